@@ -1,0 +1,28 @@
+"""Errors that the CLI turns into one-line messages and fixed exit codes.
+
+Exit codes: 0 ok, 1 internal error, 2 usage error (click), 3 bad input
+(meshes, correspondence files, ground truth), 4 bad checkpoint / model,
+5 some items of a batch failed.
+"""
+
+EXIT_BAD_INPUT = 3
+EXIT_BAD_CHECKPOINT = 4
+EXIT_BATCH_FAILED = 5
+
+
+class FmatchError(Exception):
+    """A user-facing error: the message is printed as one line."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class InputError(FmatchError):
+    """Bad input data: a mesh, map or ground-truth file."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class CheckpointError(FmatchError):
+    """A file that is not an fmatch checkpoint, or one of another format version."""
+
+    exit_code = EXIT_BAD_CHECKPOINT
