@@ -110,6 +110,191 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
         sys.exit(5 if len(failed) < len(files) else 3)
 
 
+@cli.command()
+@click.option("--data", required=True, type=click.Path(), help="Folder of training meshes (or a dataset with off/).")
+@click.option("--split", type=click.Path(), default=None, help="File listing the shape names to train on.")
+@click.option("--steps", default=5000, show_default=True, type=click.IntRange(1), help="Training steps (pairs).")
+@click.option("--out", "out", default="fmatch_model.pt", show_default=True, type=click.Path(), help="Checkpoint file.")
+@click.option("--resume", is_flag=True, help="Continue exactly from --out.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--input", "input_type", type=click.Choice(["wks", "xyz"]), default="wks", show_default=True)
+@click.option("--k", "k", default=200, show_default=True, type=click.IntRange(8, 2000))
+@click.option("--lr", default=1e-3, show_default=True, type=float)
+@click.option("--sample", default=1000, show_default=True, type=click.IntRange(16),
+              help="Vertices per shape on which the soft maps are formed.")
+@click.option("--w-bij", default=1.0, show_default=True, type=float)
+@click.option("--w-orth", default=1.0, show_default=True, type=float)
+@click.option("--w-couple", default=1.0, show_default=True, type=float)
+@click.option("--w-contrast", default=10.0, show_default=True, type=float)
+@click.option("--checkpoint-every", default=300.0, show_default=True, type=float, help="Seconds between checkpoints.")
+@common_options
+def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
+          w_contrast, checkpoint_every, cache_dir, device, quiet):
+    """Train the matcher without supervision on random pairs of shapes."""
+    import torch
+
+    from .train import Trainer, TrainConfig, select_device, training_files
+
+    torch.set_num_threads(1)
+    files = training_files(data, split)
+    cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
+                      weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast),
+                      checkpoint_every=checkpoint_every)
+    con = _console()
+    con.print(f"training on {len(files)} shapes, {steps} steps -> {out}")
+    with progress(quiet) as bar:
+        task = bar.add_task("train", total=steps, info="")
+        t0 = [None]
+
+        def on_step(step, st):
+            import time as _t
+
+            now = _t.perf_counter()
+            if t0[0] is None:
+                t0[0] = (now, step)
+            rate = (step - t0[0][1]) / max(now - t0[0][0], 1e-9)
+            bar.update(task, completed=step,
+                       info=f"loss {st['loss']:.2f} (bij {st['bij']:.2f} orth {st['orth']:.2f} "
+                            f"couple {st['couple']:.2f} contrast {st['contrast']:.2f}) "
+                            f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
+
+        trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=select_device(device), resume=resume,
+                          on_step=on_step, log=con.print)
+        bar.update(task, completed=trainer.step)
+        stats = trainer.run()
+    learned = trainer.model.learned()
+    con.print(f"saved {out} at step {trainer.step}: lambda {learned['lambda_']:.2f}, gamma {learned['gamma']:.3f}"
+              + (f", last loss {stats['loss']:.3f}" if stats else ""))
+
+
+@cli.command(name="eval")
+@click.argument("inputs", nargs=-1, type=click.Path(), metavar="[A B CORR]")
+@click.option("--gt-a", type=click.Path(dir_okay=False),
+              help="Ground truth on A: vertex list (.vts 1-based, .txt/.npy 0-based) or SHREC'16 .baryc_gt.")
+@click.option("--gt-b", type=click.Path(dir_okay=False), help="Ground truth on B: vertex list (line k <-> line k of --gt-a).")
+@click.option("--gt", "gt_kind", type=click.Choice(["identity"]), default=None,
+              help="'identity': vertex i of A corresponds to vertex i of B (same vertex order).")
+@click.option("--geodesic", type=click.Choice(["dijkstra", "exact"]), default="dijkstra", show_default=True,
+              help="Edge-graph Dijkstra (literature standard) or exact polyhedral geodesics (slow, cached).")
+@click.option("--data", type=click.Path(file_okay=False), help="Dataset mode: folder with off/<name>.off and corres/<name>.vts.")
+@click.option("--pairs", type=click.Path(dir_okay=False), help="Dataset mode: file of 'nameA nameB' lines.")
+@click.option("--pred-dir", type=click.Path(file_okay=False),
+              help="Dataset mode: folder of maps named <nameA>__<nameB>.txt (or .npy).")
+@click.option("--csv", "csv_path", type=click.Path(dir_okay=False), help="Write per-pair results as CSV.")
+@click.option("--plot", type=click.Path(dir_okay=False), help="Write the PCK curve as a PNG.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
+@common_options
+def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path, plot, as_json,
+          cache_dir, device, quiet):
+    """Mean geodesic error (x100, unit area), PCK and AUC of maps A -> B.
+
+    \b
+    fmatch eval A B CORR --gt-a A.vts --gt-b B.vts     (or --gt identity, or --gt-a A.baryc_gt)
+    fmatch eval --data DIR --pairs PAIRS.txt --pred-dir PRED [--csv out.csv]
+    """
+    import json
+
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from . import evaluate as ev
+    from .io_maps import read_map, read_pairs
+
+    geo_cache = cache_dir if geodesic == "exact" else None   # Dijkstra is cheaper than its cache
+    dataset = any(x is not None for x in (data, pairs, pred_dir))
+    if dataset:
+        if inputs or gt_a or gt_b or gt_kind:
+            raise click.UsageError("dataset mode (--data/--pairs/--pred-dir) takes no A B CORR or --gt options")
+        if None in (data, pairs, pred_dir):
+            raise click.UsageError("dataset mode needs all of --data, --pairs and --pred-dir")
+        pair_list = read_pairs(pairs)
+        with progress(quiet) as bar:
+            task = bar.add_task("eval", total=len(pair_list), info="")
+            results = ev.evaluate_dataset(data, pair_list, pred_dir, method=geodesic, cache_dir=geo_cache,
+                                          on_pair=lambda r: bar.update(task, advance=1, info=f"{r.a} {r.b}"))
+    else:
+        if len(inputs) != 3:
+            raise click.UsageError("give A B CORR (or --data/--pairs/--pred-dir for a dataset)")
+        if gt_kind and (gt_a or gt_b):
+            raise click.UsageError("--gt identity excludes --gt-a/--gt-b")
+        if not gt_kind and not gt_a:
+            raise click.UsageError("ground truth needed: --gt-a/--gt-b, or --gt identity")
+        if gt_a and str(gt_a).lower().endswith(".baryc_gt") and gt_b:
+            raise click.UsageError("--gt-b is not used with a .baryc_gt ground truth on A")
+        if gt_a and not str(gt_a).lower().endswith(".baryc_gt") and not gt_b:
+            raise click.UsageError("--gt-b is needed with a vertex list on A")
+        from .mesh import load_mesh
+
+        path_a, path_b, corr = inputs
+        ma, mb = load_mesh(path_a), load_mesh(path_b)
+        for w in ma.warnings + mb.warnings:
+            _showwarning(w, None, None, None)
+        p2p = read_map(corr, n_source=ma.n_original, n_target=mb.n_original, source_name=path_a)
+        ga, gb = ev.load_ground_truth(ma, mb, gt_a, gt_b, identity=gt_kind == "identity")
+        with progress(quiet or geodesic == "dijkstra") as bar:
+            task = bar.add_task("geodesics", total=None, info="")
+            geo = ev.mesh_geodesics(mb, geodesic, cache_dir=geo_cache,
+                                    on_progress=lambda d, t: bar.update(task, completed=d, total=t))
+            results = [ev.evaluate_pair(ma, mb, p2p, ga, gb, geo=geo, a_name=ev.shape_stem(path_a),
+                                        b_name=ev.shape_stem(path_b))]
+    summary = ev.summarise(results)
+    if csv_path:
+        ev.write_csv(csv_path, results)
+    if plot and summary["n_evaluated"]:
+        label = "all pairs" if dataset else f"{results[0].a} -> {results[0].b}"
+        ev.plot_pck(plot, [(label, np.asarray(summary["pck"]["thresholds"]), np.asarray(summary["pck"]["values"]))],
+                    title=f"PCK ({geodesic} geodesics)")
+    failed = [r for r in results if not r.ok]
+    if as_json:
+        click.echo(json.dumps({"geodesic": geodesic, "summary": summary,
+                               "pairs": [r.summary() for r in results]}, indent=1))
+    else:
+        table = Table("pairs", "mean error x100", "median x100", "AUC", title="fmatch eval" if dataset else None)
+        if summary["n_evaluated"]:
+            label = f"{summary['n_evaluated']}/{summary['n_pairs']}" if dataset else f"{results[0].a} -> {results[0].b}"
+            table.add_row(label, f"{summary['mean_error_x100']:.2f}", f"{summary['median_error_x100']:.2f}",
+                          f"{summary['auc']:.3f}")
+        else:
+            table.add_row(f"0/{summary['n_pairs']}", "-", "-", "-")
+        Console().print(table)
+    for r in failed[:10]:
+        click.echo(f"fmatch: error: {r.a} -> {r.b}: {r.error}", err=True)
+    if len(failed) > 10:
+        click.echo(f"fmatch: error: ... and {len(failed) - 10} more failed pairs", err=True)
+    if failed:
+        sys.exit(5 if len(failed) < len(results) else 3)
+
+
+@cli.command(name="transfer")
+@click.argument("path_a", metavar="A", type=click.Path())
+@click.argument("path_b", metavar="B", type=click.Path())
+@click.argument("corr", metavar="CORR", type=click.Path())
+@click.option("--out-dir", "-o", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("--scalar", type=click.Path(dir_okay=False), help="One float per vertex of B (colormap) to transfer.")
+@click.option("--labels", type=click.Path(dir_okay=False), help="One integer label per vertex of B to transfer.")
+@click.option("--cmap", default="viridis", show_default=True, help="Matplotlib colormap for --scalar.")
+@click.option("--png", is_flag=True, help="Also write pair.png, a render of A and B side by side.")
+@click.option("--quiet", "-q", is_flag=True, help="No warnings.")
+def transfer_cmd(path_a, path_b, corr, out_dir, scalar, labels, cmap, png, quiet):
+    """Colour B and carry its colours to A through the map A -> B (coloured PLYs, optional PNG).
+
+    Writes OUT_DIR/b_<B>.ply (reference colours, or --scalar/--labels) and
+    OUT_DIR/a_<A>.ply (vertex i of A takes the colour of vertex CORR[i] of B).
+    """
+    from .transfer import transfer as run_transfer
+
+    _state["quiet"] = quiet
+    if scalar and labels:
+        raise click.UsageError("--scalar and --labels exclude each other")
+    import matplotlib
+
+    if cmap not in matplotlib.colormaps:
+        raise click.BadParameter(f"unknown colormap '{cmap}'", param_hint="--cmap")
+    for p in run_transfer(path_a, path_b, corr, out_dir, scalar_path=scalar, labels_path=labels, png=png, cmap=cmap):
+        click.echo(p)
+
+
 def main(argv=None):
     """Console-script entry point: turns FmatchError into a one-line message."""
     warnings.showwarning = _showwarning

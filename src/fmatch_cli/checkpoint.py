@@ -1,0 +1,87 @@
+"""Save / load / validate checkpoints: a plain state dict plus a JSON-able config.
+
+Loaded with torch.load(weights_only=True): no pickled code ever runs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+import torch
+
+from . import __version__
+from .errors import CheckpointError
+from .nn.model import FMatchModel
+
+CHECKPOINT_FORMAT = 1
+SHIPPED_DIR = os.path.join(os.path.dirname(__file__), "models")
+SHIPPED = {"faust": "faust.pt", "smal": "smal.pt"}
+
+
+def atomic_torch_save(obj, path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(path, model: FMatchModel, k: int, extra: dict | None = None, train_state: dict | None = None):
+    """model weights + config (+ optimiser/scheduler/RNG state for --resume)."""
+    config = dict(format=CHECKPOINT_FORMAT, fmatch_version=__version__, torch_version=torch.__version__,
+                  model=model.config, k=k, learned=model.learned(), **(extra or {}))
+    obj = {"fmatch_checkpoint": CHECKPOINT_FORMAT, "config_json": json.dumps(config),
+           "model": model.state_dict()}
+    if train_state is not None:
+        obj["train_state"] = train_state
+    atomic_torch_save(obj, path)
+
+
+def resolve_model(name_or_path: str | None) -> str:
+    """A shipped model name ('faust', 'smal') or a file path -> a file path."""
+    name = name_or_path or "faust"
+    if name in SHIPPED:
+        path = os.path.join(SHIPPED_DIR, SHIPPED[name])
+        if not os.path.exists(path):
+            raise CheckpointError(f"shipped model '{name}' is not installed ({path} missing)")
+        return path
+    return name
+
+
+def read_checkpoint(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types on garbage
+        raise CheckpointError(f"{path}: not a readable fmatch checkpoint ({type(exc).__name__})") from None
+    if not isinstance(obj, dict) or "fmatch_checkpoint" not in obj:
+        raise CheckpointError(f"{path}: not an fmatch checkpoint")
+    if obj["fmatch_checkpoint"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {obj['fmatch_checkpoint']} is not supported "
+                              f"(this fmatch {__version__} reads format {CHECKPOINT_FORMAT})")
+    try:
+        obj["config"] = json.loads(obj["config_json"])
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError(f"{path}: checkpoint config is missing or corrupt") from None
+    return obj
+
+
+def load_model(name_or_path: str | None, device="cpu") -> tuple[FMatchModel, dict]:
+    """Load a model for inference; returns (model in eval mode, config)."""
+    path = resolve_model(name_or_path)
+    obj = read_checkpoint(path)
+    cfg = obj["config"]
+    try:
+        model = FMatchModel(**cfg["model"])
+        model.load_state_dict(obj["model"])
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: checkpoint does not fit the model ({str(exc).splitlines()[0][:100]})") from None
+    return model.to(device).eval(), cfg

@@ -1,0 +1,137 @@
+"""The unsupervised losses of the paper (METHOD.md section 5) and their sampled estimates.
+
+Map directions: C_xy (k, k) takes coefficients on X to Y; Pi_yx (n_y, n_x) is a soft
+point map whose row i is a distribution over vertices of X for vertex i of Y, and its
+functional map is C^Pi_xy = Phi_y^+ Pi_yx Phi_x.
+
+Sampled estimate (training and TTA): the soft maps are formed on s random vertices of
+each shape. Phi^+ on a sample S is the mass-weighted least-squares pseudo-inverse
+P_S = (Phi_S^T M_S Phi_S)^-1 Phi_S^T M_S (k, s), so that P_S Phi_S = I exactly: an
+ideal (one-hot) soft map still gives C^Pi = I and C^Pi = C for the true map.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+TAU = 0.07
+DEFAULT_WEIGHTS = dict(bij=1.0, orth=1.0, couple=1.0, contrast=10.0, dirichlet=0.0)
+
+
+def frob2(a: torch.Tensor) -> torch.Tensor:
+    return (a * a).sum()
+
+
+def bijectivity(C_xy, C_yx):
+    I = torch.eye(C_xy.shape[0], dtype=C_xy.dtype, device=C_xy.device)
+    return frob2(C_xy @ C_yx - I) + frob2(C_yx @ C_xy - I)
+
+
+def orthogonality(C_xy, C_yx, diag_x=None, diag_y=None):
+    """||C^T C - I||^2 in both directions; ``diag_*`` replaces I for partial shapes."""
+    I = torch.eye(C_xy.shape[0], dtype=C_xy.dtype, device=C_xy.device)
+    Dx = I if diag_x is None else torch.diag(diag_x)
+    Dy = I if diag_y is None else torch.diag(diag_y)
+    return frob2(C_xy.T @ C_xy - Dx) + frob2(C_yx.T @ C_yx - Dy)
+
+
+def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU) -> torch.Tensor:
+    """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau): each vertex of A over vertices of B."""
+    return torch.softmax(F_a @ F_b.T / tau, dim=1)
+
+
+def coupling(C_xy, C_yx, Cpi_xy, Cpi_yx):
+    return frob2(C_xy - Cpi_xy) + frob2(C_yx - Cpi_yx)
+
+
+def contrastive(Cpi_xx, Cpi_yy):
+    I = torch.eye(Cpi_xx.shape[0], dtype=Cpi_xx.dtype, device=Cpi_xx.device)
+    return frob2(Cpi_xx - I) + frob2(Cpi_yy - I)
+
+
+def dirichlet(Pi_yx, xyz_x, W_y):
+    """Smoothness of the soft map: trace((Pi_yx X)^T W_y (Pi_yx X)) with W_y the stiffness."""
+    mapped = Pi_yx @ xyz_x
+    return (mapped * (W_y @ mapped)).sum()
+
+
+def partial_diag(evals_full: torch.Tensor, evals_part: torch.Tensor) -> torch.Tensor:
+    """Diagonal target of C^T C for a partial shape: 1 for the eigenvalues of the full shape
+    that the part's spectrum reaches (Rodola et al. 2017 slope), else 0."""
+    r = int((evals_full <= evals_part.max()).sum())
+    d = torch.zeros_like(evals_full)
+    d[:r] = 1.0
+    return d
+
+
+@dataclass
+class Sample:
+    """A vertex sample of one shape: idx (s,), evecs (s, k) = Phi[idx], pinv (k, s) = P_S."""
+
+    idx: torch.Tensor
+    evecs: torch.Tensor
+    pinv: torch.Tensor
+
+
+def sample_shape(ops, s: int, generator=None) -> Sample:
+    """s random vertices (all when s >= n) and the least-squares pseudo-inverse on them."""
+    n = ops.n
+    if s >= n:
+        idx = torch.arange(n, device=ops.mass.device)
+        return Sample(idx, ops.evecs, ops.evecs_trans)
+    idx = torch.randperm(n, generator=generator)[:s].to(ops.mass.device)
+    ev = ops.evecs[idx]
+    w = ops.mass[idx] * (ops.mass.sum() / ops.mass[idx].sum())
+    G = ev.T @ (w[:, None] * ev)
+    k = G.shape[0]
+    G = G + 1e-6 * torch.eye(k, dtype=G.dtype, device=G.device) * G.diagonal().mean()
+    pinv = torch.linalg.solve(G, (w[:, None] * ev).T)
+    return Sample(idx, ev, pinv)
+
+
+def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, tau=TAU,
+              partial_y: torch.Tensor | None = None, ops_x=None, ops_y=None, W_y=None):
+    """Total loss and its terms for one pair (features (n, c) on all vertices).
+
+    partial_y: diagonal target (k,) when Y is a partial shape (orthogonality of C_xy
+    only on the part of X's spectrum Y covers); bijectivity then only on that block.
+    W_y: sparse stiffness of Y for the Dirichlet term (needs all of Y's rows).
+    """
+    w = dict(DEFAULT_WEIGHTS, **(weights or {}))
+    fx, fy = F_x[smp_x.idx], F_y[smp_y.idx]
+    Pi_yx = soft_map(fy, fx, tau)
+    Pi_xy = soft_map(fx, fy, tau)
+    Cpi_xy = smp_y.pinv @ (Pi_yx @ smp_x.evecs)
+    Cpi_yx = smp_x.pinv @ (Pi_xy @ smp_y.evecs)
+    Cpi_xx = smp_x.pinv @ (soft_map(fx, fx, tau) @ smp_x.evecs)
+    Cpi_yy = smp_y.pinv @ (soft_map(fy, fy, tau) @ smp_y.evecs)
+    terms = {}
+    if partial_y is None:
+        terms["bij"] = bijectivity(C_xy, C_yx)
+        terms["orth"] = orthogonality(C_xy, C_yx)
+    else:
+        D = torch.diag(partial_y)
+        terms["bij"] = frob2(D @ (C_yx @ C_xy) @ D - D)
+        terms["orth"] = frob2(C_xy.T @ C_xy - D)
+    terms["couple"] = coupling(C_xy, C_yx, Cpi_xy, Cpi_yx)
+    terms["contrast"] = contrastive(Cpi_xx, Cpi_yy)
+    if w.get("dirichlet", 0) and W_y is not None and ops_x is not None:
+        Pi_full = soft_map(F_y, fx, tau)
+        terms["dirichlet"] = dirichlet(Pi_full, ops_x.xyz[smp_x.idx], W_y)
+    total = sum(w[name] * val for name, val in terms.items())
+    return total, terms
+
+
+def dense_pair_loss(F_x, F_y, C_xy, C_yx, ops_x, ops_y, weights=None, tau=TAU):
+    """The straightforward loss: full n x n soft maps (reference for tests and benchmarks)."""
+    w = dict(DEFAULT_WEIGHTS, **(weights or {}))
+    terms = {
+        "bij": bijectivity(C_xy, C_yx),
+        "orth": orthogonality(C_xy, C_yx),
+        "couple": coupling(C_xy, C_yx, ops_y.evecs_trans @ soft_map(F_y, F_x, tau) @ ops_x.evecs,
+                           ops_x.evecs_trans @ soft_map(F_x, F_y, tau) @ ops_y.evecs),
+        "contrast": contrastive(ops_x.evecs_trans @ soft_map(F_x, F_x, tau) @ ops_x.evecs,
+                                ops_y.evecs_trans @ soft_map(F_y, F_y, tau) @ ops_y.evecs),
+    }
+    return sum(w[n] * v for n, v in terms.items()), terms

@@ -1,0 +1,147 @@
+"""DiffusionNet feature extractor (Sharp et al., TOG 2022), written from the paper.
+
+Shapes: n vertices, K = k_eig eigenpairs used for diffusion, C = width.
+Operators come from one `SpectralShape` through `ShapeOps` (torch tensors).
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def sparse_to_torch(m, device=None) -> torch.Tensor:
+    """scipy CSR (n, n) -> torch sparse CSR float32."""
+    m = m.tocsr()
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore")
+        return torch.sparse_csr_tensor(torch.from_numpy(m.indptr.astype(np.int64)),
+                                       torch.from_numpy(m.indices.astype(np.int64)),
+                                       torch.from_numpy(m.data.astype(np.float32)),
+                                       size=m.shape, device=device)
+
+
+@dataclass
+class ShapeOps:
+    """Torch views of the per-shape operators the network, solver and losses use.
+
+    mass (n,), evals (k,), evecs (n, k), evecs_trans (k, n), grad_x / grad_y (n, n)
+    sparse, wks (n, 128), xyz (n, 3) unit-area coordinates.
+    """
+
+    mass: torch.Tensor
+    evals: torch.Tensor
+    evecs: torch.Tensor
+    evecs_trans: torch.Tensor
+    grad_x: torch.Tensor
+    grad_y: torch.Tensor
+    wks: torch.Tensor
+    xyz: torch.Tensor
+
+    @property
+    def n(self) -> int:
+        return int(self.mass.shape[0])
+
+    @classmethod
+    def from_shape(cls, s, device=None, k: int | None = None) -> "ShapeOps":
+        k = k or s.k
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
+        evecs = t(s.evecs[:, :k])
+        mass = t(s.mass)
+        return cls(mass=mass, evals=t(s.evals[:k]), evecs=evecs,
+                   evecs_trans=(evecs * mass[:, None]).T.contiguous(),
+                   grad_x=sparse_to_torch(s.grad_x, device), grad_y=sparse_to_torch(s.grad_y, device),
+                   wks=t(s.wks), xyz=t(s.vertices))
+
+
+class LearnedTimeDiffusion(nn.Module):
+    """Per-channel heat diffusion in the spectral basis: x -> Phi exp(-Lambda t) Phi^T M x."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.diffusion_time = nn.Parameter(torch.zeros(width))
+
+    def forward(self, x, evals, evecs, evecs_trans):
+        # x (n, C); evals (K,); evecs (n, K); evecs_trans (K, n)
+        with torch.no_grad():
+            self.diffusion_time.clamp_(min=1e-8)
+        spec = evecs_trans @ x                                         # (K, C)
+        coefs = torch.exp(-evals[:, None] * self.diffusion_time[None, :])
+        return evecs @ (coefs * spec)                                  # (n, C)
+
+
+class SpatialGradientFeatures(nn.Module):
+    """tanh(<g, A g>) for per-vertex tangent gradient vectors g = (gx, gy), A complex-linear."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.A_re = nn.Linear(width, width, bias=False)
+        self.A_im = nn.Linear(width, width, bias=False)
+
+    def forward(self, gx, gy):
+        b_re = self.A_re(gx) - self.A_im(gy)
+        b_im = self.A_re(gy) + self.A_im(gx)
+        return torch.tanh(gx * b_re + gy * b_im)
+
+
+class DiffusionNetBlock(nn.Module):
+    def __init__(self, width: int, mlp_hidden: int | None = None):
+        super().__init__()
+        h = mlp_hidden or width
+        self.diffusion = LearnedTimeDiffusion(width)
+        self.gradient_features = SpatialGradientFeatures(width)
+        self.mlp = nn.Sequential(nn.Linear(3 * width, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(),
+                                 nn.Linear(h, width))
+
+    def forward(self, x, ops: ShapeOps, k_eig: int):
+        x_diff = self.diffusion(x, ops.evals[:k_eig], ops.evecs[:, :k_eig], ops.evecs_trans[:k_eig])
+        gx = ops.grad_x @ x_diff
+        gy = ops.grad_y @ x_diff
+        x_grad = self.gradient_features(gx, gy)
+        return x + self.mlp(torch.cat([x, x_diff, x_grad], dim=1))
+
+
+class DiffusionNet(nn.Module):
+    """Features (n, c_out), L2-normalised per vertex, from WKS or xyz input."""
+
+    def __init__(self, c_in: int = 128, c_out: int = 256, width: int = 128, n_blocks: int = 4,
+                 k_eig: int = 128, input_type: str = "wks"):
+        super().__init__()
+        self.config = dict(c_in=c_in, c_out=c_out, width=width, n_blocks=n_blocks, k_eig=k_eig,
+                           input_type=input_type)
+        self.k_eig = k_eig
+        self.input_type = input_type
+        self.first = nn.Linear(c_in, width)
+        self.blocks = nn.ModuleList(DiffusionNetBlock(width) for _ in range(n_blocks))
+        self.last = nn.Linear(width, c_out)
+
+    def input_features(self, ops: ShapeOps, augment: bool = False) -> torch.Tensor:
+        if self.input_type == "wks":
+            return ops.wks
+        xyz = ops.xyz
+        if augment:
+            xyz = random_rotate_scale(xyz)
+        return xyz
+
+    def forward(self, ops: ShapeOps, augment: bool = False) -> torch.Tensor:
+        x = self.first(self.input_features(ops, augment))
+        for block in self.blocks:
+            x = block(x, ops, self.k_eig)
+        return nn.functional.normalize(self.last(x), dim=-1)
+
+
+def random_rotate_scale(xyz: torch.Tensor, scale_range=(0.9, 1.1)) -> torch.Tensor:
+    """A random rotation (uniform on SO(3)) and isotropic scaling of (n, 3) points."""
+    q = torch.randn(4, device=xyz.device)
+    q = q / q.norm()
+    w, x, y, z = q
+    R = torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+        torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+        torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+    ])
+    s = torch.empty(1, device=xyz.device).uniform_(*scale_range)
+    return (xyz @ R.T) * s

@@ -1,0 +1,96 @@
+"""Self-adaptive regularised functional map solver (the paper's section 3.1).
+
+C_xy = argmin_C ||C A_x - A_y||^2 + lambda * sum_ij [M_res^gamma]_ij C_ij^2, with
+A_x = Phi_x^+ F_x (k, c). Row i of C_xy solves the k x k system
+(A_x A_x^T + lambda diag(M[i, :])) C_i = A_x A_y[i, :]^T; all rows in one batched call.
+lambda > 0 and gamma in (0, 1) are learned (log-lambda, sigmoid-gamma).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def safe_pow(x: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """x ** gamma for x >= 0 with a finite gradient in gamma at x == 0 (where it is 0)."""
+    pos = x > 0
+    safe = torch.where(pos, x, torch.ones_like(x))
+    return torch.where(pos, torch.exp(gamma * torch.log(safe)), torch.zeros_like(x))
+
+
+def resolvent_mask(evals_x: torch.Tensor, evals_y: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """M_res (k_y, k_x): [i, j] penalises C_ij between eigenvalue i of Y and j of X (Ren et al. 2019)."""
+    scale = torch.maximum(evals_x.max(), evals_y.max()).clamp(min=1e-12)
+    ax = safe_pow(evals_x / scale, gamma)
+    ay = safe_pow(evals_y / scale, gamma)
+    re = (ay / (ay ** 2 + 1))[:, None] - (ax / (ax ** 2 + 1))[None, :]
+    im = (1 / (ay ** 2 + 1))[:, None] - (1 / (ax ** 2 + 1))[None, :]
+    return re ** 2 + im ** 2
+
+
+class _RowSolve(torch.autograd.Function):
+    """X[i] = (S + lam * diag(D[i]))^-1 B[i] for all rows i, S (k, k) SPD-ish, D, B (k, k).
+
+    The backward pass reuses the forward factorisation: with U[i] = K_i^-1 G[i],
+    dB = U, dS = -U^T X, dD = -lam * U * X, dlam = -sum(U * X * D). This avoids
+    autograd's dense (k, k, k) gradient of the batched factorisation.
+    """
+
+    @staticmethod
+    def forward(ctx, S, D, B, lam):
+        systems = S.unsqueeze(0) + lam * torch.diag_embed(D)          # (k, k, k)
+        L, info = torch.linalg.cholesky_ex(systems)
+        if bool((info > 0).any()):  # not positive definite: LU for every row
+            LU, piv = torch.linalg.lu_factor(systems)
+            X = torch.linalg.lu_solve(LU, piv, B.unsqueeze(-1)).squeeze(-1)
+            ctx.save_for_backward(LU, piv, X, D, lam)
+            ctx.lu = True
+        else:
+            X = torch.cholesky_solve(B.unsqueeze(-1), L).squeeze(-1)
+            ctx.save_for_backward(L, X, D, lam)
+            ctx.lu = False
+        return X
+
+    @staticmethod
+    def backward(ctx, G):
+        if ctx.lu:
+            LU, piv, X, D, lam = ctx.saved_tensors
+            U = torch.linalg.lu_solve(LU, piv, G.unsqueeze(-1), adjoint=True).squeeze(-1)
+        else:
+            L, X, D, lam = ctx.saved_tensors
+            U = torch.cholesky_solve(G.unsqueeze(-1), L).squeeze(-1)
+        UX = U * X
+        return -U.T @ X, -lam * UX, U, -(UX * D).sum()
+
+
+class RegularizedFMSolver(nn.Module):
+    """forward(A_x, A_y, evals_x, evals_y) -> C_xy (k_y, k_x), mapping X coefficients to Y."""
+
+    def __init__(self, lambda_init: float = 100.0, gamma_init: float = 0.5, learn: bool = True):
+        super().__init__()
+        g = min(max(gamma_init, 1e-4), 1 - 1e-4)
+        self.log_lambda = nn.Parameter(torch.tensor(math.log(lambda_init)), requires_grad=learn)
+        self.gamma_logit = nn.Parameter(torch.tensor(math.log(g / (1 - g))), requires_grad=learn)
+
+    @property
+    def lam(self) -> torch.Tensor:
+        return self.log_lambda.exp()
+
+    @property
+    def gamma(self) -> torch.Tensor:
+        return torch.sigmoid(self.gamma_logit)
+
+    def forward(self, A_x, A_y, evals_x, evals_y, lam: torch.Tensor | None = None):
+        lam = self.lam if lam is None else lam
+        mask = resolvent_mask(evals_x, evals_y, self.gamma)            # (k, k)
+        AAt = A_x @ A_x.T                                              # (k, k)
+        rhs = A_y @ A_x.T                                              # (k, k): row i is (A_x A_y[i]^T)^T
+        return _RowSolve.apply(AAt, mask, rhs, lam)                    # (k_y, k_x)
+
+    def reference(self, A_x, A_y, evals_x, evals_y):
+        """The same solve through plain autograd, for tests and the reference benchmark."""
+        mask = resolvent_mask(evals_x, evals_y, self.gamma)
+        systems = (A_x @ A_x.T).unsqueeze(0) + self.lam * torch.diag_embed(mask)
+        return torch.linalg.solve(systems, (A_y @ A_x.T).unsqueeze(-1)).squeeze(-1)

@@ -1,0 +1,174 @@
+"""Unsupervised training: random pairs, Adam with cosine decay, atomic checkpoints, exact resume."""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .checkpoint import read_checkpoint, save_checkpoint
+from .errors import FmatchError, InputError
+from .losses import DEFAULT_WEIGHTS, pair_loss, sample_shape
+from .mesh import find_meshes
+from .nn.diffusion_net import ShapeOps
+from .nn.model import FMatchModel
+from .preprocess import load_shape
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 5000
+    lr: float = 1e-3
+    lr_min: float = 1e-4
+    k: int = 200
+    sample: int = 1000
+    input_type: str = "wks"
+    seed: int = 0
+    weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
+    checkpoint_every: float = 300.0
+    augment: bool = True
+
+
+def select_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise FmatchError("--device cuda: no CUDA device is available")
+    return torch.device(device)
+
+
+def training_files(data: str, split: str | None = None) -> list[str]:
+    """Mesh files of a training set: a folder (or its off/ subfolder), optionally filtered by a
+    split file listing one shape name (file stem) per line."""
+    root = os.path.join(data, "off") if os.path.isdir(os.path.join(data, "off")) else data
+    if not os.path.isdir(root):
+        raise InputError(f"{data}: not a folder of meshes")
+    files = find_meshes([root])
+    if split:
+        try:
+            with open(split) as fh:
+                names = {ln.strip() for ln in fh if ln.strip() and not ln.startswith("#")}
+        except OSError as exc:
+            raise InputError(f"{split}: cannot read split file ({exc.strerror})") from None
+        files = [f for f in files if os.path.splitext(os.path.basename(f))[0] in names]
+    if len(files) < 2:
+        raise InputError(f"{data}: need at least 2 training meshes, found {len(files)}")
+    return files
+
+
+def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample: int, generator,
+                   weights=None, augment=False, partial_y=None):
+    """Features, both functional maps and the sampled unsupervised loss of one pair."""
+    F_x = model.features(ops_x, augment=augment)
+    F_y = model.features(ops_y, augment=augment)
+    C_xy, C_yx = model.fmaps(F_x, F_y, ops_x, ops_y)
+    smp_x = sample_shape(ops_x, sample, generator)
+    smp_y = sample_shape(ops_y, sample, generator)
+    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, partial_y=partial_y)
+
+
+def _lr_lambda(cfg: TrainConfig):
+    ratio = cfg.lr_min / cfg.lr
+
+    def f(step):
+        t = min(step / max(cfg.steps, 1), 1.0)
+        return ratio + (1 - ratio) * 0.5 * (1 + np.cos(np.pi * t))
+
+    return f
+
+
+class Trainer:
+    """Holds model, optimiser, schedule and RNGs; `run()` trains to cfg.steps."""
+
+    def __init__(self, files, cfg: TrainConfig, out: str, cache_dir=None, device="cpu",
+                 resume: bool = False, on_step=None, log=print):
+        self.cfg, self.out, self.device, self.on_step, self.log = cfg, out, torch.device(device), on_step, log
+        self.names = [os.path.splitext(os.path.basename(f))[0] for f in files]
+        self.ops = []
+        for f in files:
+            _, shape, _ = load_shape(f, cfg.k, cache_dir)
+            self.ops.append(ShapeOps.from_shape(shape, self.device))
+        self.model = FMatchModel(input_type=cfg.input_type).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.step = 0
+        self.elapsed = 0.0
+        if resume and os.path.exists(out):
+            self._resume()
+
+    def _resume(self):
+        obj = read_checkpoint(self.out)
+        st = obj.get("train_state")
+        if st is None:
+            raise FmatchError(f"{self.out}: checkpoint has no training state to resume from")
+        self.model.load_state_dict(obj["model"])
+        self.opt.load_state_dict(st["optimizer"])
+        self.sched.load_state_dict(st["scheduler"])
+        self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        self.gen.set_state(st["torch_gen"])
+        torch.set_rng_state(st["torch_rng"])
+        self.step = int(st["step"])
+        self.elapsed = float(st["elapsed"])
+        self.log(f"resumed from {self.out} at step {self.step}")
+
+    def save(self):
+        state = dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
+                     numpy_rng=json.dumps(self.rng.bit_generator.state), torch_gen=self.gen.get_state(),
+                     torch_rng=torch.get_rng_state(), step=self.step, elapsed=self.elapsed)
+        extra = dict(train=dict(steps=self.step, target_steps=self.cfg.steps, shapes=len(self.names),
+                                first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
+                                weights=self.cfg.weights, seed=self.cfg.seed,
+                                wall_seconds=round(self.elapsed, 1)))
+        save_checkpoint(self.out, self.model, self.cfg.k, extra=extra, train_state=state)
+
+    def train_step(self) -> dict:
+        i, j = self.rng.choice(len(self.ops), size=2, replace=False)
+        self.model.train()
+        augment = self.cfg.augment and self.cfg.input_type == "xyz"
+        loss, terms = pair_step_loss(self.model, self.ops[i], self.ops[j], self.cfg.sample, self.gen,
+                                     self.cfg.weights, augment=augment)
+        if not torch.isfinite(loss):
+            raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {self.names[j]})")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        out = {k: float(v) for k, v in terms.items()}
+        out["loss"] = float(loss)
+        out.update(self.model.learned())
+        return out
+
+    def run(self) -> dict:
+        """Train to cfg.steps. SIGINT/SIGTERM finish the current step, save, then raise
+        KeyboardInterrupt, so the last checkpoint is always a consistent state."""
+        import signal
+
+        stop = []
+        handler = lambda signum, frame: stop.append(signum)
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        last_save = time.perf_counter()
+        stats = {}
+        try:
+            while self.step < self.cfg.steps and not stop:
+                t0 = time.perf_counter()
+                stats = self.train_step()
+                self.elapsed += time.perf_counter() - t0
+                if self.on_step:
+                    self.on_step(self.step, stats)
+                if time.perf_counter() - last_save > self.cfg.checkpoint_every:
+                    self.save()
+                    last_save = time.perf_counter()
+            self.save()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+        if stop:
+            raise KeyboardInterrupt
+        return stats
