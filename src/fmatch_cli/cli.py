@@ -153,10 +153,12 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
             if t0[0] is None:
                 t0[0] = (now, step)
             rate = (step - t0[0][1]) / max(now - t0[0][0], 1e-9)
-            bar.update(task, completed=step,
-                       info=f"loss {st['loss']:.2f} (bij {st['bij']:.2f} orth {st['orth']:.2f} "
-                            f"couple {st['couple']:.2f} contrast {st['contrast']:.2f}) "
-                            f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
+            info = (f"loss {st['loss']:.2f} (bij {st['bij']:.2f} orth {st['orth']:.2f} "
+                    f"couple {st['couple']:.2f} contrast {st['contrast']:.2f}) "
+                    f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
+            bar.update(task, completed=step, info=info)
+            if not con.is_terminal and not quiet and (step % 50 == 0 or step == steps):
+                con.print(f"step {step}/{steps} {info}")  # a log line where no live bar can show
 
         trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=select_device(device), resume=resume,
                           on_step=on_step, log=con.print)
@@ -165,6 +167,112 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
     learned = trainer.model.learned()
     con.print(f"saved {out} at step {trainer.step}: lambda {learned['lambda_']:.2f}, gamma {learned['gamma']:.3f}"
               + (f", last loss {stats['loss']:.3f}" if stats else ""))
+
+
+@cli.command()
+@click.argument("meshes", nargs=-1, type=click.Path(), metavar="[A B]")
+@click.option("-o", "--out", type=click.Path(dir_okay=False), help="Output map A -> B (.txt or .npy).")
+@click.option("--model", default=None, help="Shipped model name (faust, smal) or a checkpoint file [default: faust].")
+@click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
+              help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
+@click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
+@click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
+@click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
+@click.option("--partial/--full", "partial", default=None,
+              help="A is a partial shape of B [default: detected from the area ratio].")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+@click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
+@click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
+@click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
+@click.option("--format", "fmt", type=click.Choice(["txt", "npy"]), default="txt", show_default=True,
+              help="Batch: output file type.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
+@click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
+@common_options
+def match(meshes, out, model, method, tta, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+          cache_dir, device, quiet):
+    """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
+    import json
+    import os
+
+    import numpy as np
+    import torch
+
+    from .io_maps import write_map, write_text_atomic
+    from .match import Matcher, batch_jobs, resolve_pairs, run_batch
+    from .match import shard as take_shard
+    from .train import select_device
+
+    torch.set_num_threads(1)
+    dev = str(select_device(device))
+    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir)
+    if pairs:
+        if meshes or out:
+            raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
+        if not out_dir:
+            raise click.UsageError("--pairs needs --out-dir")
+        todo = take_shard(resolve_pairs(pairs, data), shard)
+        jobs_ = batch_jobs(todo, out_dir, "." + fmt, both)
+        Matcher(**kwargs)  # fail early on a bad model, before forking workers
+        con = _console()
+        con.print(f"{len(todo)} pairs, {len(todo) - len(jobs_)} already done, {len(jobs_)} to match")
+        failed = []
+        with progress(quiet) as bar:
+            task = bar.add_task("match", total=len(jobs_), info="")
+
+            def done(r):
+                idx, err, sec = r
+                if err:
+                    failed.append((idx, err))
+                bar.update(task, advance=1, info=f"{sec:.1f} s" + (" [red]failed[/red]" if err else ""))
+
+            run_batch(jobs_, kwargs, jobs, on_done=done)
+        for idx, err in sorted(failed):
+            click.echo(f"fmatch: error: pair {idx + 1} ({todo[idx][0]} {todo[idx][1]}): {err}", err=True)
+        if failed:
+            click.echo(f"fmatch: {len(failed)} of {len(jobs_)} pairs failed", err=True)
+            sys.exit(5)
+        return
+    if len(meshes) != 2 or not out:
+        raise click.UsageError("usage: fmatch match A B -o OUT (or --pairs FILE --out-dir DIR)")
+    if os.path.splitext(out)[1].lower() not in (".txt", ".npy"):
+        raise click.UsageError(f"-o {out}: use a .txt or .npy file")
+    matcher = Matcher(**kwargs)
+    with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
+        res = matcher.match(meshes[0], meshes[1], both=both, partial=partial)
+    write_map(out, res.p2p_ab)
+    written = [out]
+    if both:
+        root, ext = os.path.splitext(out)
+        write_map(root + "_ba" + ext, res.p2p_ba)
+        written.append(root + "_ba" + ext)
+    if fmap:
+        if fmap.lower().endswith(".txt"):
+            write_text_atomic(fmap, "\n".join(" ".join(f"{x:.8g}" for x in row) for row in res.C_ba) + "\n")
+        else:
+            import io
+
+            from .io_maps import write_bytes_atomic
+
+            buf = io.BytesIO()
+            np.save(buf, res.C_ba.astype(np.float32), allow_pickle=False)
+            write_bytes_atomic(fmap, buf.getvalue())
+        written.append(fmap)
+    summary = dict(a=meshes[0], b=meshes[1], outputs=written, seconds={k: round(v, 3) for k, v in res.seconds.items()},
+                   **res.info)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    elif not quiet:
+        _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
+                         f"{res.seconds['total']:.2f} s)")
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
 
 
 @cli.command(name="eval")

@@ -56,12 +56,12 @@ def dirichlet(Pi_yx, xyz_x, W_y):
     return (mapped * (W_y @ mapped)).sum()
 
 
-def partial_diag(evals_full: torch.Tensor, evals_part: torch.Tensor) -> torch.Tensor:
-    """Diagonal target of C^T C for a partial shape: 1 for the eigenvalues of the full shape
-    that the part's spectrum reaches (Rodola et al. 2017 slope), else 0."""
-    r = int((evals_full <= evals_part.max()).sum())
-    d = torch.zeros_like(evals_full)
-    d[:r] = 1.0
+def partial_diag(k: int, area_ratio: float) -> torch.Tensor:
+    """Diagonal target (k,) of C^T C for a partial shape of `area_ratio` times the full
+    shape's area: by Weyl's law its first k eigenfunctions reach about k * area_ratio of
+    the full shape's (the slope of Rodola et al. 2017); 1 there, 0 beyond."""
+    d = torch.zeros(k)
+    d[:max(1, min(k, int(round(k * area_ratio))))] = 1.0
     return d
 
 

@@ -30,6 +30,7 @@ class TrainConfig:
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     checkpoint_every: float = 300.0
     augment: bool = True
+    model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
 
 
 def select_device(device: str = "auto") -> torch.device:
@@ -75,7 +76,7 @@ def _lr_lambda(cfg: TrainConfig):
 
     def f(step):
         t = min(step / max(cfg.steps, 1), 1.0)
-        return ratio + (1 - ratio) * 0.5 * (1 + np.cos(np.pi * t))
+        return float(ratio + (1 - ratio) * 0.5 * (1 + np.cos(np.pi * t)))  # float: weights_only-safe
 
     return f
 
@@ -91,12 +92,12 @@ class Trainer:
         for f in files:
             _, shape, _ = load_shape(f, cfg.k, cache_dir)
             self.ops.append(ShapeOps.from_shape(shape, self.device))
-        self.model = FMatchModel(input_type=cfg.input_type).to(self.device)
+        torch.manual_seed(cfg.seed)  # before the model: its initial weights depend on the seed only
+        self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        torch.manual_seed(cfg.seed)
         self.step = 0
         self.elapsed = 0.0
         if resume and os.path.exists(out):
@@ -140,8 +141,8 @@ class Trainer:
         self.opt.step()
         self.sched.step()
         self.step += 1
-        out = {k: float(v) for k, v in terms.items()}
-        out["loss"] = float(loss)
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["loss"] = float(loss.detach())
         out.update(self.model.learned())
         return out
 
@@ -157,7 +158,7 @@ class Trainer:
         stats = {}
         try:
             while self.step < self.cfg.steps and not stop:
-                t0 = time.perf_counter()
+                t0 = time.perf_counter()  # a SIGINT lands in `stop`: the step always completes
                 stats = self.train_step()
                 self.elapsed += time.perf_counter() - t0
                 if self.on_step:

@@ -40,6 +40,14 @@ class ShapeOps:
     grad_y: torch.Tensor
     wks: torch.Tensor
     xyz: torch.Tensor
+    k_diff: int = 128
+    evecs_diff: torch.Tensor | None = None        # (n, k_diff) contiguous, for diffusion
+    evecs_trans_diff: torch.Tensor | None = None  # (k_diff, n)
+
+    def __post_init__(self):
+        kd = min(self.k_diff, self.evecs.shape[1])
+        self.evecs_diff = self.evecs[:, :kd].contiguous()
+        self.evecs_trans_diff = self.evecs_trans[:kd].contiguous()
 
     @property
     def n(self) -> int:
@@ -97,7 +105,11 @@ class DiffusionNetBlock(nn.Module):
                                  nn.Linear(h, width))
 
     def forward(self, x, ops: ShapeOps, k_eig: int):
-        x_diff = self.diffusion(x, ops.evals[:k_eig], ops.evecs[:, :k_eig], ops.evecs_trans[:k_eig])
+        if ops.evecs_diff.shape[1] == k_eig:
+            evecs, evecs_trans = ops.evecs_diff, ops.evecs_trans_diff
+        else:
+            evecs, evecs_trans = ops.evecs[:, :k_eig], ops.evecs_trans[:k_eig]
+        x_diff = self.diffusion(x, ops.evals[:k_eig], evecs, evecs_trans)
         gx = ops.grad_x @ x_diff
         gy = ops.grad_y @ x_diff
         x_grad = self.gradient_features(gx, gy)

@@ -1,0 +1,229 @@
+"""Inference: network features, test-time adaptation, point-map extraction, ZoomOut baseline,
+and the batch runner.
+
+Direction: `match(A, B)` returns p2p_ab, one vertex of B for each original vertex of A.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .checkpoint import load_model
+from .errors import FmatchError
+from .losses import pair_loss, partial_diag, sample_shape
+from .maps import fmap_to_p2p, laplacian_fmap, soft_spectral_map, to_original, zoomout
+from .nn.diffusion_net import ShapeOps
+from .preprocess import load_shape
+
+DEFAULT_TTA = 15
+
+
+@dataclass
+class MatchResult:
+    p2p_ab: np.ndarray                      # (n_a original,) vertices of B
+    p2p_ba: np.ndarray | None = None        # (n_b original,) vertices of A, with --both
+    C_ba: np.ndarray | None = None          # (k, k) functional map B -> A coefficients
+    seconds: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: float = 1e-3, seed: int = 0,
+                    partial_a=None):
+    """A copy of the model adapted to one pair by `steps` Adam steps of the unsupervised loss
+    (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape."""
+    if steps <= 0:
+        return model
+    tuned = copy.deepcopy(model).train()
+    opt = torch.optim.Adam(tuned.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        F_a, F_b = tuned.features(ops_a), tuned.features(ops_b)
+        C_ab, C_ba = tuned.fmaps(F_a, F_b, ops_a, ops_b)
+        # X = B (full), Y = A (possibly partial)
+        loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops_b, sample, gen),
+                            sample_shape(ops_a, sample, gen), partial_y=partial_a)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(tuned.parameters(), 1.0)
+        opt.step()
+    return tuned.eval()
+
+
+def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, max_targets: int = 20000):
+    """p2p_ab (cleaned vertices) and C_ba from the soft map: C_ba = Phi_a^+ Pi_ab Phi_b, then
+    nearest neighbours in the spectral embedding (chunked; no n x n matrix)."""
+    targets = None
+    if ops_b.n > max_targets:
+        targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
+    C_ba = ops_a.evecs_trans @ soft_spectral_map(F_a, F_b, ops_b.evecs, targets=targets)
+    return fmap_to_p2p(C_ba, ops_a.evecs, ops_b.evecs), C_ba
+
+
+class Matcher:
+    """Loads a model once and matches many pairs (shared spectral cache)."""
+
+    def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
+                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None):
+        self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
+        if method == "network":
+            self.model, self.cfg = load_model(model, self.device)
+            self.k = int(self.cfg["k"]) if k is None else k
+            self.tta = DEFAULT_TTA if tta is None else tta
+        elif method == "zoomout":
+            self.model, self.cfg, self.k, self.tta = None, {}, k or 200, 0
+        else:
+            raise FmatchError(f"unknown method '{method}' (network, zoomout)")
+
+    def _shape(self, path):
+        mesh, shape, _ = load_shape(path, self.k, self.cache_dir)
+        return mesh, ShapeOps.from_shape(shape, self.device)
+
+    def match(self, path_a, path_b, both: bool = False, partial: bool | None = None) -> MatchResult:
+        t = {"start": time.perf_counter()}
+        mesh_a, ops_a = self._shape(path_a)
+        mesh_b, ops_b = self._shape(path_b)
+        t["preprocess"] = time.perf_counter()
+        area_ratio = float(mesh_area(mesh_a) / max(mesh_area(mesh_b), 1e-30))
+        if partial is None:
+            partial = area_ratio < 0.9
+        info = dict(vertices_a=mesh_a.n_original, vertices_b=mesh_b.n_original, method=self.method,
+                    partial=bool(partial))
+        if self.method == "zoomout":
+            C_ba, p2p_ab, p2p_ba = self._zoomout(ops_a, ops_b, both)
+            t["tta"] = t["features"] = time.perf_counter()
+        else:
+            diag_a = partial_diag(self.k, area_ratio) if partial else None
+            model = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a)
+            t["tta"] = time.perf_counter()
+            with torch.no_grad():
+                F_a, F_b = model.features(ops_a), model.features(ops_b)
+                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b)
+                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a)[0] if both else None
+            info.update(tta_steps=self.tta, **model.learned())
+            t["features"] = time.perf_counter()
+        res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
+                          p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
+                          C_ba=C_ba.cpu().numpy(), info=info)
+        res.seconds = dict(preprocess=t["preprocess"] - t["start"], tta=t["tta"] - t["preprocess"],
+                           inference=t["features"] - t["tta"], total=time.perf_counter() - t["start"])
+        return res
+
+    def _zoomout(self, ops_a, ops_b, both):
+        k0 = min(30, self.k)
+        C_ab = laplacian_fmap(ops_a.wks, ops_b.wks, ops_a.evals, ops_b.evals, ops_a.evecs_trans,
+                              ops_b.evecs_trans, k0)
+        # C_ba from descriptors the other way round, refined by ZoomOut up to k
+        C_ba0 = laplacian_fmap(ops_b.wks, ops_a.wks, ops_b.evals, ops_a.evals, ops_b.evecs_trans,
+                               ops_a.evecs_trans, k0)
+        k_final = min(self.k, 100)
+        p2p_ab, C_ba = zoomout(C_ba0, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k_final)
+        p2p_ba = zoomout(C_ab, ops_b.evecs, ops_a.evecs, ops_b.evecs_trans, k_final)[0] if both else None
+        return C_ba, p2p_ab, p2p_ba
+
+
+def mesh_area(mesh) -> float:
+    v, f = mesh.vertices, mesh.faces
+    if len(f) == 0:
+        return float(len(v))
+    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
+# ----------------------------------------------------------------------------- batch
+
+
+def resolve_pairs(pairs_path: str, data: str | None = None) -> list[tuple[str, str]]:
+    """Pairs file lines 'A B': mesh paths (relative to the current folder or to the pairs
+    file), or shape names looked up as DATA/off/<name>.off or DATA/<name>.<ext>."""
+    from .io_maps import _read_text, _rows
+    from .mesh import MESH_EXTENSIONS
+
+    toks, _ = _rows(pairs_path, _read_text(pairs_path), 2, "pairs")
+    base = os.path.dirname(os.path.abspath(pairs_path))
+
+    def find(name):
+        cands = [name, os.path.join(base, name)]
+        if data:
+            cands += [os.path.join(data, "off", name + ".off")]
+            cands += [os.path.join(data, name + e) for e in MESH_EXTENSIONS] + [os.path.join(data, name)]
+        for c in cands:
+            if os.path.isfile(c):
+                return c
+        return name  # reported as a missing file when matched
+
+    return [(find(a), find(b)) for a, b in toks]
+
+
+def shard(items: list, spec: str | None) -> list:
+    """'I/N' (1-based I) -> every N-th item starting at I-1."""
+    if not spec:
+        return items
+    try:
+        i, n = (int(x) for x in spec.split("/"))
+        assert 1 <= i <= n
+    except (ValueError, AssertionError):
+        raise FmatchError(f"--shard '{spec}': expected I/N with 1 <= I <= N") from None
+    return items[i - 1::n]
+
+
+_worker = {}
+
+
+def _init_worker(kwargs):
+    torch.set_num_threads(1)
+    _worker["m"] = Matcher(**kwargs)
+
+
+def _run_pair(job):
+    """Match one pair and write its outputs; returns (index, error or None, seconds)."""
+    from .io_maps import write_map
+
+    idx, a, b, out, out_ba = job
+    t0 = time.perf_counter()
+    try:
+        res = _worker["m"].match(a, b, both=out_ba is not None)
+        write_map(out, res.p2p_ab)
+        if out_ba is not None:
+            write_map(out_ba, res.p2p_ba)
+        return idx, None, time.perf_counter() - t0
+    except FmatchError as exc:
+        return idx, str(exc), time.perf_counter() - t0
+
+
+def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
+    """(index, a, b, out path, out path of B -> A or None) for the pairs whose outputs are missing."""
+    from .io_maps import pair_output_name
+
+    jobs = []
+    for i, (a, b) in enumerate(pairs):
+        out = os.path.join(out_dir, pair_output_name(a, b, ext))
+        out_ba = os.path.join(out_dir, pair_output_name(b, a, ext)) if both else None
+        if os.path.exists(out) and (out_ba is None or os.path.exists(out_ba)):
+            continue
+        jobs.append((i, a, b, out, out_ba))
+    return jobs
+
+
+def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None) -> list[tuple]:
+    """Run jobs with one model load per process; returns [(index, error, seconds)]."""
+    results = []
+    if n_jobs <= 1:
+        _init_worker(matcher_kwargs)
+        for job in jobs:
+            results.append(_run_pair(job))
+            if on_done:
+                on_done(results[-1])
+        return results
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=n_jobs, initializer=_init_worker, initargs=(matcher_kwargs,)) as ex:
+        futs = [ex.submit(_run_pair, j) for j in jobs]
+        for f in as_completed(futs):
+            results.append(f.result())
+            if on_done:
+                on_done(results[-1])
+    return results

@@ -1,0 +1,78 @@
+"""Losses: their fixed points, and the sampled estimate against the dense one."""
+import unittest
+
+import numpy as np
+import torch
+
+torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+import trimesh
+
+from fmatch_cli.losses import (bijectivity, contrastive, dense_pair_loss, orthogonality, pair_loss,
+                               partial_diag, sample_shape, soft_map)
+from fmatch_cli.mesh import validate
+from fmatch_cli.nn.diffusion_net import ShapeOps
+from fmatch_cli.spectral import compute_spectral
+
+
+def sphere_ops(k=30, subdiv=3):
+    m = trimesh.creation.icosphere(subdivisions=subdiv)
+    return ShapeOps.from_shape(compute_spectral(validate("sphere", m.vertices, m.faces), k))
+
+
+class TestLosses(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.ops = sphere_ops()
+
+    def _self_fmap(self, F):
+        o = self.ops
+        return o.evecs_trans @ soft_map(F, F) @ o.evecs
+
+    def test_contrastive_zero_for_one_hot_large_for_constant(self):
+        n = self.ops.n
+        one_hot = torch.eye(n)
+        c_one = contrastive(self._self_fmap(one_hot), self._self_fmap(one_hot))
+        const = torch.nn.functional.normalize(torch.ones(n, 8), dim=1)
+        c_const = contrastive(self._self_fmap(const), self._self_fmap(const))
+        self.assertLess(float(c_one), 1e-3)
+        k = self.ops.evals.shape[0]
+        self.assertGreater(float(c_const), 2 * (k - 1) * 0.99)  # only the constant function survives
+
+    def test_fmap_terms_vanish_for_identity(self):
+        I = torch.eye(10)
+        self.assertEqual(float(bijectivity(I, I)), 0.0)
+        self.assertEqual(float(orthogonality(I, I)), 0.0)
+        R, _ = torch.linalg.qr(torch.randn(10, 10))
+        self.assertLess(float(orthogonality(R, R.T)), 1e-8)
+        self.assertLess(float(bijectivity(R, R.T)), 1e-8)
+        self.assertGreater(float(orthogonality(2 * I, I)), 1.0)
+
+    def test_sampled_pinv_is_exact_on_the_basis(self):
+        smp = sample_shape(self.ops, 200, torch.Generator().manual_seed(0))
+        np.testing.assert_allclose((smp.pinv @ smp.evecs).numpy(), np.eye(30), atol=1e-3)
+        full = sample_shape(self.ops, 10 ** 6)
+        self.assertEqual(full.idx.numel(), self.ops.n)
+
+    def test_sampled_loss_close_to_dense(self):
+        torch.manual_seed(0)
+        o = self.ops
+        F_x = torch.nn.functional.normalize(o.evecs[:, :16] + 0.1 * torch.randn(o.n, 16), dim=1)
+        F_y = torch.nn.functional.normalize(o.evecs[:, :16] + 0.1 * torch.randn(o.n, 16), dim=1)
+        C = torch.eye(30) + 0.05 * torch.randn(30, 30)
+        dense, _ = dense_pair_loss(F_x, F_y, C, C.T, o, o)
+        g = torch.Generator().manual_seed(0)
+        full, _ = pair_loss(F_x, F_y, C, C.T, sample_shape(o, 10 ** 6), sample_shape(o, 10 ** 6))
+        self.assertAlmostEqual(float(full), float(dense), places=2)  # no sampling: the same loss
+        est = np.mean([float(pair_loss(F_x, F_y, C, C.T, sample_shape(o, 400, g), sample_shape(o, 400, g))[0])
+                       for _ in range(5)])
+        self.assertLess(abs(est / float(dense) - 1), 0.15)
+
+    def test_partial_diag(self):
+        d = partial_diag(100, 0.3)
+        self.assertEqual(int(d.sum()), 30)
+        self.assertEqual(float(d[0]), 1.0)
+        self.assertEqual(float(d[-1]), 0.0)
+
+
+if __name__ == "__main__":
+    unittest.main()

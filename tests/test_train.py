@@ -1,0 +1,110 @@
+"""Training: the loss goes down, resume is exact, checkpoints are validated."""
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import unittest
+
+import numpy as np
+import torch
+
+torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+import trimesh
+
+from fmatch_cli.checkpoint import load_model, read_checkpoint
+from fmatch_cli.errors import CheckpointError
+from fmatch_cli.train import Trainer, TrainConfig, pair_step_loss
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+EXAMPLES = os.path.join(HERE, "..", "examples", "meshes")
+SMALL = dict(width=16, c_out=32, k_eig=16)
+
+
+def small_cfg(steps, **kw):
+    return TrainConfig(steps=steps, k=30, sample=300, model=SMALL, checkpoint_every=1e9, **kw)
+
+
+def write_spheres(folder):
+    """Three smooth deformations of an icosphere with the same connectivity."""
+    base = trimesh.creation.icosphere(subdivisions=3)
+    files = []
+    for i, s in enumerate([(1, 1, 1), (1.3, 0.9, 1), (0.8, 1.1, 1.2)]):
+        v = base.vertices * np.array(s)
+        v = v + 0.1 * np.sin(3 * base.vertices[:, [1, 2, 0]]) * i
+        p = os.path.join(folder, f"s{i}.obj")
+        trimesh.Trimesh(v, base.faces, process=False).export(p)
+        files.append(p)
+    return files
+
+
+class TestTraining(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory()
+        cls.files = write_spheres(cls.tmp.name)
+        cls.cache = os.path.join(cls.tmp.name, "cache")
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def _fixed_loss(self, trainer):
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(123)
+            return float(pair_step_loss(trainer.model, trainer.ops[0], trainer.ops[1], 300, g)[0])
+
+    def test_training_lowers_the_loss_on_the_example_humans(self):
+        files = [os.path.join(EXAMPLES, f) for f in ("human_rest_3k.obj", "human_run01_3k.obj",
+                                                     "human_fight01_3k.obj")]
+        out = os.path.join(self.tmp.name, "human.pt")
+        tr = Trainer(files, small_cfg(20), out, cache_dir=self.cache, log=lambda *a: None)
+        before = self._fixed_loss(tr)
+        tr.run()
+        after = self._fixed_loss(tr)
+        self.assertLess(after, 0.9 * before)
+        model, cfg = load_model(out)
+        self.assertEqual(cfg["train"]["steps"], 20)
+        self.assertIn("lambda_", cfg["learned"])
+        self.assertNotEqual(cfg["learned"]["lambda_"], 100.0)  # lambda is learned
+
+    def test_resume_reproduces_the_uninterrupted_run(self):
+        a = os.path.join(self.tmp.name, "a.pt")
+        b = os.path.join(self.tmp.name, "b.pt")
+        Trainer(self.files, small_cfg(6), a, cache_dir=self.cache, log=lambda *x: None).run()
+        def interrupt(step, stats):  # a real SIGINT after step 3, as from Ctrl-C
+            if step == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        with self.assertRaises(KeyboardInterrupt):
+            Trainer(self.files, small_cfg(6), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
+        self.assertEqual(read_checkpoint(b)["train_state"]["step"], 3)
+        Trainer(self.files, small_cfg(6), b, cache_dir=self.cache, resume=True, log=lambda *x: None).run()
+        sa, sb = read_checkpoint(a)["model"], read_checkpoint(b)["model"]
+        for name in sa:
+            self.assertTrue(torch.equal(sa[name], sb[name]), name)
+
+    def test_bad_checkpoints_give_a_clear_error(self):
+        junk = os.path.join(self.tmp.name, "junk.pt")
+        with open(junk, "wb") as fh:
+            fh.write(b"not a checkpoint at all")
+        foreign = os.path.join(self.tmp.name, "foreign.pt")
+        torch.save({"weights": torch.zeros(3)}, foreign)
+        for path in (junk, foreign, os.path.join(self.tmp.name, "missing.pt")):
+            with self.assertRaises(CheckpointError):
+                load_model(path)
+        other = os.path.join(self.tmp.name, "other.pt")
+        torch.save({"fmatch_checkpoint": 99, "config_json": "{}", "model": {}}, other)
+        with self.assertRaisesRegex(CheckpointError, "format 99"):
+            load_model(other)
+        r = subprocess.run([sys.executable, "-m", "fmatch_cli.cli", "match", self.files[0], self.files[1],
+                            "-o", os.path.join(self.tmp.name, "x.txt"), "--model", junk, "--no-cache"],
+                           capture_output=True, text=True)
+        self.assertEqual(r.returncode, 4, r.stderr)
+        self.assertNotIn("Traceback", r.stderr)
+        self.assertEqual(len(r.stderr.strip().splitlines()), 1)
+        self.assertFalse(os.path.exists(os.path.join(self.tmp.name, "x.txt")))
+
+
+if __name__ == "__main__":
+    unittest.main()
