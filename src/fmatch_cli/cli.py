@@ -51,9 +51,10 @@ def common_options(f):
 def progress(quiet):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    con = _console()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
-                    console=_console(), disable=quiet, transient=False)
+                    console=con, disable=quiet or not con.is_terminal, transient=False)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -158,7 +159,7 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
                     f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
             bar.update(task, completed=step, info=info)
             if not con.is_terminal and not quiet and (step % 50 == 0 or step == steps):
-                con.print(f"step {step}/{steps} {info}")  # a log line where no live bar can show
+                click.echo(f"step {step}/{steps} {info}", err=True)  # a log line where no live bar shows
 
         trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=select_device(device), resume=resume,
                           on_step=on_step, log=con.print)
@@ -176,6 +177,8 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
+@click.option("--tta-scope", type=click.Choice(["head", "all"]), default="head", show_default=True,
+              help="Weights TTA adapts: the last block, output layer and solver (head), or all.")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
@@ -189,7 +192,7 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -205,7 +208,7 @@ def match(meshes, out, model, method, tta, both, fmap, partial, as_json, pairs, 
 
     torch.set_num_threads(1)
     dev = str(select_device(device))
-    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir)
+    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

@@ -37,8 +37,14 @@ def orthogonality(C_xy, C_yx, diag_x=None, diag_y=None):
 
 
 def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU) -> torch.Tensor:
-    """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau): each vertex of A over vertices of B."""
-    return torch.softmax(F_a @ F_b.T / tau, dim=1)
+    """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau) of L2-normalised features: each
+    vertex of A over vertices of B."""
+    return torch.softmax(normalize(F_a) @ normalize(F_b).T / tau, dim=1)
+
+
+def normalize(F: torch.Tensor) -> torch.Tensor:
+    """Per-vertex L2 normalisation (n, c)."""
+    return torch.nn.functional.normalize(F, dim=-1)
 
 
 def coupling(C_xy, C_yx, Cpi_xy, Cpi_yx):

@@ -23,7 +23,9 @@ def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int = 2048) -> 
 
 
 def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """p2p_ab by maximum feature similarity (features L2-normalised)."""
+    """p2p_ab by maximum cosine similarity of features."""
+    F_a = torch.nn.functional.normalize(F_a, dim=-1)
+    F_b = torch.nn.functional.normalize(F_b, dim=-1)
     out = torch.empty(F_a.shape[0], dtype=torch.long, device=F_a.device)
     for s in range(0, F_a.shape[0], chunk):
         out[s:s + chunk] = (F_a[s:s + chunk] @ F_b.T).argmax(1)
@@ -35,7 +37,8 @@ def soft_spectral_map(F_a, F_b, evecs_b, tau=0.07, chunk: int = 1024, targets=No
 
     targets: optional subset of B's vertices (indices) to which the soft map is restricted.
     """
-    Fb = F_b if targets is None else F_b[targets]
+    F_a = torch.nn.functional.normalize(F_a, dim=-1)
+    Fb = torch.nn.functional.normalize(F_b if targets is None else F_b[targets], dim=-1)
     Eb = evecs_b if targets is None else evecs_b[targets]
     out = torch.empty(F_a.shape[0], Eb.shape[1], dtype=Eb.dtype, device=Eb.device)
     for s in range(0, F_a.shape[0], chunk):

@@ -33,23 +33,40 @@ class MatchResult:
 
 
 def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: float = 1e-3, seed: int = 0,
-                    partial_a=None):
+                    partial_a=None, scope: str = "head"):
     """A copy of the model adapted to one pair by `steps` Adam steps of the unsupervised loss
-    (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape."""
+    (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape.
+
+    scope "all" adapts every weight; "head" adapts the last DiffusionNet block, the output
+    layer and the solver's lambda and gamma, on hidden features of the first blocks computed
+    once, which makes a step about four times cheaper.
+    """
     if steps <= 0:
         return model
     tuned = copy.deepcopy(model).train()
-    opt = torch.optim.Adam(tuned.parameters(), lr=lr)
+    net = tuned.net
+    if scope == "head":
+        start = len(net.blocks) - 1
+        with torch.no_grad():
+            hid_a, hid_b = net.trunk(ops_a, start), net.trunk(ops_b, start)
+        params = list(net.blocks[start:].parameters()) + list(net.last.parameters()) + list(tuned.solver.parameters())
+        feats = lambda: (net.head(hid_a, ops_a, start), net.head(hid_b, ops_b, start))
+    elif scope == "all":
+        params = list(tuned.parameters())
+        feats = lambda: (tuned.features(ops_a), tuned.features(ops_b))
+    else:
+        raise FmatchError(f"unknown TTA scope '{scope}' (head, all)")
+    opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(steps):
-        F_a, F_b = tuned.features(ops_a), tuned.features(ops_b)
+        F_a, F_b = feats()
         C_ab, C_ba = tuned.fmaps(F_a, F_b, ops_a, ops_b)
         # X = B (full), Y = A (possibly partial)
         loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops_b, sample, gen),
                             sample_shape(ops_a, sample, gen), partial_y=partial_a)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(tuned.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
     return tuned.eval()
 
@@ -68,8 +85,9 @@ class Matcher:
     """Loads a model once and matches many pairs (shared spectral cache)."""
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
-                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None):
+                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "head"):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
+        self.tta_scope = tta_scope
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
@@ -98,13 +116,14 @@ class Matcher:
             t["tta"] = t["features"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            model = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a)
+            model = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
+                                    scope=self.tta_scope)
             t["tta"] = time.perf_counter()
             with torch.no_grad():
                 F_a, F_b = model.features(ops_a), model.features(ops_b)
                 p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b)
                 p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a)[0] if both else None
-            info.update(tta_steps=self.tta, **model.learned())
+            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **model.learned())
             t["features"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),

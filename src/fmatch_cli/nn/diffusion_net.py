@@ -117,7 +117,8 @@ class DiffusionNetBlock(nn.Module):
 
 
 class DiffusionNet(nn.Module):
-    """Features (n, c_out), L2-normalised per vertex, from WKS or xyz input."""
+    """Features (n, c_out) from WKS or xyz input. They are not normalised here: the solver
+    takes them as they are, and soft maps L2-normalise them per vertex first."""
 
     def __init__(self, c_in: int = 128, c_out: int = 256, width: int = 128, n_blocks: int = 4,
                  k_eig: int = 128, input_type: str = "wks"):
@@ -139,10 +140,20 @@ class DiffusionNet(nn.Module):
         return xyz
 
     def forward(self, ops: ShapeOps, augment: bool = False) -> torch.Tensor:
+        return self.head(self.trunk(ops, len(self.blocks), augment), ops, len(self.blocks))
+
+    def trunk(self, ops: ShapeOps, n_blocks: int, augment: bool = False) -> torch.Tensor:
+        """Hidden features (n, width) after the input layer and the first n_blocks blocks."""
         x = self.first(self.input_features(ops, augment))
-        for block in self.blocks:
+        for block in self.blocks[:n_blocks]:
             x = block(x, ops, self.k_eig)
-        return nn.functional.normalize(self.last(x), dim=-1)
+        return x
+
+    def head(self, x: torch.Tensor, ops: ShapeOps, start: int) -> torch.Tensor:
+        """Output features (n, c_out) from the hidden features after block `start`."""
+        for block in self.blocks[start:]:
+            x = block(x, ops, self.k_eig)
+        return self.last(x)
 
 
 def random_rotate_scale(xyz: torch.Tensor, scale_range=(0.9, 1.1)) -> torch.Tensor:

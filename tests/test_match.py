@@ -1,0 +1,140 @@
+"""fmatch match: single pairs, both directions, formats, batch mode, the shipped model."""
+import os
+import subprocess
+import sys
+import tempfile
+import unittest
+
+import numpy as np
+import torch
+
+torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+
+from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
+from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
+from fmatch_cli.match import Matcher  # noqa: E402
+from fmatch_cli.mesh import load_mesh  # noqa: E402
+from fmatch_cli.train import Trainer  # noqa: E402
+
+from test_train import small_cfg, write_spheres  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+EX = os.path.join(HERE, "..", "examples", "meshes")
+REST, RUN = os.path.join(EX, "human_rest_3k.obj"), os.path.join(EX, "human_run01_3k.obj")
+
+
+def fmatch(*args):
+    return subprocess.run([sys.executable, "-m", "fmatch_cli.cli", *args], capture_output=True, text=True)
+
+
+class TestMatchMechanics(unittest.TestCase):
+    """Formats, directions and batch behaviour, with a tiny model trained on spheres."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory()
+        d = cls.tmp.name
+        cls.files = write_spheres(d)
+        cls.cache = os.path.join(d, "cache")
+        cls.model = os.path.join(d, "tiny.pt")
+        Trainer(cls.files, small_cfg(5), cls.model, cache_dir=cls.cache, log=lambda *a: None).run()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def run_match(self, *extra):
+        return fmatch("match", *extra, "--model", self.model, "--cache-dir", self.cache, "-q")
+
+    def test_txt_and_npy_agree_and_both_directions(self):
+        d = self.tmp.name
+        a, b = self.files[0], self.files[1]
+        r = self.run_match(a, b, "-o", os.path.join(d, "m.txt"), "--tta", "0", "--both",
+                           "--fmap", os.path.join(d, "C.npy"))
+        self.assertEqual(r.returncode, 0, r.stderr)
+        r = self.run_match(a, b, "-o", os.path.join(d, "m.npy"), "--tta", "0", "--json")
+        self.assertEqual(r.returncode, 0, r.stderr)
+        self.assertIn('"vertices_a"', r.stdout)
+        txt = np.loadtxt(os.path.join(d, "m.txt"), dtype=np.int64)
+        npy = np.load(os.path.join(d, "m.npy"), allow_pickle=False)
+        self.assertEqual(npy.dtype, np.int64)
+        np.testing.assert_array_equal(txt, npy)
+        n_a, n_b = load_mesh(a).n_original, load_mesh(b).n_original
+        self.assertEqual(txt.shape, (n_a,))
+        self.assertTrue((txt >= 0).all() and (txt < n_b).all())
+        ba = np.loadtxt(os.path.join(d, "m_ba.txt"), dtype=np.int64)
+        self.assertEqual(ba.shape, (n_b,))
+        C = np.load(os.path.join(d, "C.npy"))
+        self.assertEqual(C.shape, (30, 30))
+
+    def test_tta_changes_nothing_on_disk_and_runs(self):
+        m = Matcher(self.model, tta=2, cache_dir=self.cache)
+        before = {k: v.clone() for k, v in m.model.state_dict().items()}
+        res = m.match(self.files[0], self.files[1])
+        self.assertEqual(res.info["tta_steps"], 2)
+        for k, v in m.model.state_dict().items():  # the next pair starts from the trained weights
+            self.assertTrue(torch.equal(before[k], v), k)
+
+    def test_batch_resumes_and_reports_a_broken_pair(self):
+        d = tempfile.mkdtemp(dir=self.tmp.name)
+        broken = os.path.join(d, "broken.off")
+        with open(broken, "w") as fh:
+            fh.write("OFF\n3 1 0\n0 0 0\n")
+        pairs = os.path.join(d, "pairs.txt")
+        with open(pairs, "w") as fh:
+            fh.write(f"{self.files[0]} {self.files[1]}\n{broken} {self.files[1]}\n{self.files[1]} {self.files[2]}\n")
+        out = os.path.join(d, "out")
+        r = self.run_match("--pairs", pairs, "--out-dir", out, "--tta", "0")
+        self.assertEqual(r.returncode, 5, r.stderr)
+        self.assertIn("broken.off", r.stderr)
+        self.assertNotIn("Traceback", r.stderr)
+        done = sorted(os.listdir(out))
+        self.assertEqual(done, ["s0__s1.txt", "s1__s2.txt"])
+        stamp = os.path.getmtime(os.path.join(out, "s0__s1.txt"))
+        os.remove(os.path.join(out, "s1__s2.txt"))
+        r = self.run_match("--pairs", pairs, "--out-dir", out, "--tta", "0", "--shard", "1/1")
+        self.assertEqual(r.returncode, 5)
+        self.assertEqual(os.path.getmtime(os.path.join(out, "s0__s1.txt")), stamp)  # skipped, not redone
+        self.assertTrue(os.path.exists(os.path.join(out, "s1__s2.txt")))
+        self.assertFalse([f for f in os.listdir(out) if f.startswith(".tmp")])
+
+    def test_zoomout_baseline_needs_no_model(self):
+        """An asymmetric bumpy sphere matched to a re-ordered copy of itself: near the true map."""
+        import trimesh
+
+        base = trimesh.creation.icosphere(subdivisions=3)
+        rng = np.random.default_rng(0)
+        centres = rng.normal(size=(3, 3))
+        centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+        v = base.vertices * (1 + sum(h * np.exp(-((base.vertices - c) ** 2).sum(1) / 0.15)
+                                     for h, c in zip((0.5, 0.3, 0.2), centres)))[:, None]
+        perm = rng.permutation(len(v))
+        a = os.path.join(self.tmp.name, "bumpy.obj")
+        b = os.path.join(self.tmp.name, "bumpy_perm.obj")
+        trimesh.Trimesh(v, base.faces, process=False).export(a)
+        inv = np.argsort(perm)  # vertex i of A is vertex inv[i] of B
+        trimesh.Trimesh(v[perm], inv[base.faces], process=False).export(b)
+        res = Matcher(method="zoomout", cache_dir=self.cache, k=30).match(a, b)
+        mb = load_mesh(b)
+        err = geodesic_errors(mb.vertices, mb.faces, res.p2p_ab, np.arange(len(v)), inv).mean()
+        self.assertLess(err * 100, 5.0)
+
+
+@unittest.skipUnless(os.path.exists(os.path.join(SHIPPED_DIR, SHIPPED["faust"])),
+                     "the shipped model is not installed (src/fmatch_cli/models/faust.pt)")
+class TestShippedModel(unittest.TestCase):
+    def test_example_humans_match_with_low_error(self):
+        """CC0 human rest -> run pose (same vertex order: the ground truth is the identity)."""
+        with tempfile.TemporaryDirectory() as d:
+            out = os.path.join(d, "corr.txt")
+            r = fmatch("match", REST, RUN, "-o", out, "--tta", "0", "--cache-dir", os.path.join(d, "c"), "-q")
+            self.assertEqual(r.returncode, 0, r.stderr)
+            p2p = np.loadtxt(out, dtype=np.int64)
+        mb = load_mesh(RUN)
+        ident = np.arange(mb.n_vertices)
+        err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident).mean() * 100
+        self.assertLess(err, 8.0)
+
+
+if __name__ == "__main__":
+    unittest.main()
