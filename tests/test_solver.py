@@ -113,3 +113,19 @@ class TestMaps(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TestLargeMeshSearch(unittest.TestCase):
+    def test_subset_search_with_descent_finds_the_exact_match_on_a_grid(self):
+        import trimesh
+
+        from fmatch_cli.maps import greedy_descent, neighbours
+
+        m = trimesh.creation.icosphere(subdivisions=4)
+        base = torch.tensor(m.vertices, dtype=torch.float32)
+        nb = neighbours(m.faces, len(base))
+        self.assertEqual(nb.shape[0], len(base))
+        query = base[torch.randperm(len(base))[:200]] * 1.0
+        start = torch.zeros(200, dtype=torch.long)  # all start at vertex 0
+        found = greedy_descent(query, base, start, nb)
+        np.testing.assert_allclose(base[found].numpy(), query.numpy(), atol=1e-6)

@@ -20,16 +20,23 @@ SHIPPED = {"faust": "faust.pt", "smal": "smal.pt"}
 
 
 def atomic_torch_save(obj, path: str) -> None:
+    from .io_maps import write_error
+
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     os.close(fd)
     try:
         torch.save(obj, tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise write_error(path, exc) from None
         raise
 
 
@@ -64,8 +71,9 @@ def read_checkpoint(path: str) -> dict:
         raise CheckpointError(f"{path}: not a readable fmatch checkpoint ({type(exc).__name__})") from None
     if not isinstance(obj, dict) or "fmatch_checkpoint" not in obj:
         raise CheckpointError(f"{path}: not an fmatch checkpoint")
-    if obj["fmatch_checkpoint"] != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: checkpoint format {obj['fmatch_checkpoint']} is not supported "
+    fmt = obj["fmatch_checkpoint"]
+    if type(fmt) is not int or fmt != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {' '.join(str(fmt).split())[:40]} is not supported "
                               f"(this fmatch {__version__} reads format {CHECKPOINT_FORMAT})")
     try:
         obj["config"] = json.loads(obj["config_json"])
@@ -80,8 +88,27 @@ def load_model(name_or_path: str | None, device="cpu") -> tuple[FMatchModel, dic
     obj = read_checkpoint(path)
     cfg = obj["config"]
     try:
+        int(cfg["k"])  # the matcher needs it
         model = FMatchModel(**cfg["model"])
         model.load_state_dict(obj["model"])
-    except (KeyError, TypeError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: checkpoint does not fit the model ({str(exc).splitlines()[0][:100]})") from None
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        msg = (str(exc).splitlines() or [type(exc).__name__])[0][:100]
+        raise CheckpointError(f"{path}: checkpoint does not fit the model ({msg})") from None
     return model.to(device).eval(), cfg
+
+
+def export_model(src: str, dst: str) -> dict:
+    """Copy a training checkpoint without its optimiser / RNG state (what ships in the package)."""
+    obj = read_checkpoint(src)
+    out = {k: obj[k] for k in ("fmatch_checkpoint", "config_json", "model")}
+    atomic_torch_save(out, dst)
+    return obj["config"]
+
+
+if __name__ == "__main__":  # python -m fmatch_cli.checkpoint export SRC DST
+    import sys
+
+    if len(sys.argv) != 4 or sys.argv[1] != "export":
+        sys.exit("usage: python -m fmatch_cli.checkpoint export SRC.pt DST.pt")
+    cfg = export_model(sys.argv[2], sys.argv[3])
+    print(json.dumps(cfg["learned"]), cfg.get("train", {}).get("steps"))

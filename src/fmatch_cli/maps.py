@@ -12,27 +12,34 @@ import torch
 from .nn.fmap_solver import _RowSolve
 
 
-def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+def _chunk(n_cols: int, budget: int = 1 << 24) -> int:
+    """Rows per chunk so that a (rows, n_cols) float32 block stays near 64 MB."""
+    return max(1, min(4096, budget // max(n_cols, 1)))
+
+
+def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
     """For each row of query (n_q, d), the index of its nearest row of database (n_d, d)."""
     d2 = (database * database).sum(1)
     out = torch.empty(query.shape[0], dtype=torch.long, device=query.device)
+    chunk = chunk or _chunk(database.shape[0])
     for s in range(0, query.shape[0], chunk):
         q = query[s:s + chunk]
         out[s:s + chunk] = (d2[None, :] - 2 * q @ database.T).argmin(1)
     return out
 
 
-def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
     """p2p_ab by maximum cosine similarity of features."""
     F_a = torch.nn.functional.normalize(F_a, dim=-1)
     F_b = torch.nn.functional.normalize(F_b, dim=-1)
     out = torch.empty(F_a.shape[0], dtype=torch.long, device=F_a.device)
+    chunk = chunk or _chunk(F_b.shape[0])
     for s in range(0, F_a.shape[0], chunk):
         out[s:s + chunk] = (F_a[s:s + chunk] @ F_b.T).argmax(1)
     return out
 
 
-def soft_spectral_map(F_a, F_b, evecs_b, tau=0.07, chunk: int = 1024, targets=None) -> torch.Tensor:
+def soft_spectral_map(F_a, F_b, evecs_b, tau=0.07, chunk: int | None = None, targets=None) -> torch.Tensor:
     """Pi_ab Phi_b (n_a, k): the soft map's image of B's basis, one chunk of A rows at a time.
 
     targets: optional subset of B's vertices (indices) to which the soft map is restricted.
@@ -41,16 +48,58 @@ def soft_spectral_map(F_a, F_b, evecs_b, tau=0.07, chunk: int = 1024, targets=No
     Fb = torch.nn.functional.normalize(F_b if targets is None else F_b[targets], dim=-1)
     Eb = evecs_b if targets is None else evecs_b[targets]
     out = torch.empty(F_a.shape[0], Eb.shape[1], dtype=Eb.dtype, device=Eb.device)
+    chunk = chunk or _chunk(Fb.shape[0])
     for s in range(0, F_a.shape[0], chunk):
         out[s:s + chunk] = torch.softmax(F_a[s:s + chunk] @ Fb.T / tau, dim=1) @ Eb
     return out
 
 
-def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor) -> torch.Tensor:
+def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
+                max_targets: int = 20000) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
-    spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a]."""
+    spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a].
+
+    For B larger than max_targets (with faces_b given), the search runs over a random subset
+    of B and each match then descends greedily over B's edges to a local nearest vertex.
+    """
     k = C_ba.shape[0]
-    return nn_query(evecs_a[:, :k] @ C_ba, evecs_b[:, :k])
+    query, base = evecs_a[:, :k] @ C_ba, evecs_b[:, :k]
+    n_b = base.shape[0]
+    if faces_b is None or n_b <= max_targets:
+        return nn_query(query, base)
+    sub = torch.randperm(n_b, generator=torch.Generator().manual_seed(0))[:max_targets].to(base.device)
+    start = sub[nn_query(query, base[sub])]
+    return greedy_descent(query, base, start, neighbours(faces_b, n_b).to(base.device))
+
+
+def neighbours(faces, n: int) -> torch.Tensor:
+    """(n, 1 + max_degree): each vertex itself, then its neighbours (padded with itself)."""
+    f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
+    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = torch.unique(torch.cat([e, e.flip(1)]), dim=0)
+    deg = torch.bincount(e[:, 0], minlength=n)
+    width = int(deg.max()) if len(e) else 1
+    slot = torch.arange(len(e)) - torch.repeat_interleave(torch.cumsum(deg, 0) - deg, deg)
+    nb = torch.arange(n)[:, None].repeat(1, width)
+    nb[e[:, 0], slot] = e[:, 1]
+    return torch.cat([torch.arange(n)[:, None], nb], 1)
+
+
+def greedy_descent(query, base, start, nbrs, max_iter: int = 100, chunk: int = 8192) -> torch.Tensor:
+    """Move each match to its neighbour nearest to the query until none is nearer."""
+    cur = start.clone()
+    for s in range(0, query.shape[0], chunk):
+        q = query[s:s + chunk]
+        c = cur[s:s + chunk]
+        for _ in range(max_iter):
+            cand = nbrs[c]                                              # (m, width)
+            d = ((base[cand] - q[:, None, :]) ** 2).sum(-1)
+            nxt = cand.gather(1, d.argmin(1, keepdim=True)).squeeze(1)
+            if torch.equal(nxt, c):
+                break
+            c = nxt
+        cur[s:s + chunk] = c
+    return cur
 
 
 def p2p_to_fmap(p2p_ab: torch.Tensor, evecs_trans_a: torch.Tensor, evecs_b: torch.Tensor) -> torch.Tensor:

@@ -71,14 +71,15 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
     return tuned.eval()
 
 
-def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, max_targets: int = 20000):
+def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000):
     """p2p_ab (cleaned vertices) and C_ba from the soft map: C_ba = Phi_a^+ Pi_ab Phi_b, then
-    nearest neighbours in the spectral embedding (chunked; no n x n matrix)."""
+    nearest neighbours in the spectral embedding (chunked; no n x n matrix). On a B larger
+    than max_targets the soft map is restricted to a random subset of B's vertices."""
     targets = None
     if ops_b.n > max_targets:
         targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
     C_ba = ops_a.evecs_trans @ soft_spectral_map(F_a, F_b, ops_b.evecs, targets=targets)
-    return fmap_to_p2p(C_ba, ops_a.evecs, ops_b.evecs), C_ba
+    return fmap_to_p2p(C_ba, ops_a.evecs, ops_b.evecs, faces_b, max_targets), C_ba
 
 
 class Matcher:
@@ -121,8 +122,8 @@ class Matcher:
             t["tta"] = time.perf_counter()
             with torch.no_grad():
                 F_a, F_b = model.features(ops_a), model.features(ops_b)
-                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b)
-                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a)[0] if both else None
+                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces)
+                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces)[0] if both else None
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **model.learned())
             t["features"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
@@ -197,6 +198,13 @@ def _init_worker(kwargs):
     _worker["m"] = Matcher(**kwargs)
 
 
+def _init_pool_worker(kwargs):
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (see run_batch)
+    _init_worker(kwargs)
+
+
 def _run_pair(job):
     """Match one pair and write its outputs; returns (index, error or None, seconds)."""
     from .io_maps import write_map
@@ -239,10 +247,17 @@ def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None) -> list
         return results
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=n_jobs, initializer=_init_worker, initargs=(matcher_kwargs,)) as ex:
+    ex = ProcessPoolExecutor(max_workers=n_jobs, initializer=_init_pool_worker, initargs=(matcher_kwargs,))
+    try:
         futs = [ex.submit(_run_pair, j) for j in jobs]
         for f in as_completed(futs):
             results.append(f.result())
             if on_done:
                 on_done(results[-1])
+    except BaseException:
+        # Ctrl-C (or a failure): pairs not started are dropped; those in flight finish, so
+        # no half-written output is left (each output is written atomically)
+        ex.shutdown(wait=True, cancel_futures=True)
+        raise
+    ex.shutdown(wait=True)
     return results
