@@ -76,3 +76,24 @@ class TestLosses(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TestDirichlet(unittest.TestCase):
+    def test_smooth_map_has_lower_energy_than_a_scrambled_one(self):
+        from fmatch_cli.losses import dirichlet
+
+        o = sphere_ops(k=10, subdiv=2)
+        X = o.xyz
+        ident = torch.eye(o.n)
+        scrambled = ident[torch.randperm(o.n, generator=torch.Generator().manual_seed(0))]
+        self.assertLess(float(dirichlet(ident, X, o.stiffness)), 0.2 * float(dirichlet(scrambled, X, o.stiffness)))
+
+    def test_term_enters_the_loss_when_weighted(self):
+        o = sphere_ops(k=10, subdiv=2)
+        F = torch.nn.functional.normalize(torch.randn(o.n, 8), dim=1)
+        C = torch.eye(10)
+        smp = sample_shape(o, 10 ** 6)
+        _, t0 = pair_loss(F, F, C, C, smp, smp, ops_x=o, ops_y=o)
+        _, t1 = pair_loss(F, F, C, C, smp, smp, weights=dict(dirichlet=1.0), ops_x=o, ops_y=o)
+        self.assertNotIn("dirichlet", t0)
+        self.assertGreater(float(t1["dirichlet"]), 0.0)

@@ -6,6 +6,7 @@ Exit codes: 0 ok, 1 internal error, 2 usage error, 3 bad input, 4 bad checkpoint
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import warnings
 
@@ -127,19 +128,30 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
 @click.option("--w-orth", default=1.0, show_default=True, type=float)
 @click.option("--w-couple", default=1.0, show_default=True, type=float)
 @click.option("--w-contrast", default=10.0, show_default=True, type=float)
+@click.option("--w-dirichlet", default=0.0, show_default=True, type=float,
+              help="Dirichlet smoothness of the soft map (URSSM uses it for non-isometric data).")
 @click.option("--checkpoint-every", default=300.0, show_default=True, type=float, help="Seconds between checkpoints.")
+@click.option("--val-pairs", type=click.Path(dir_okay=False), default=None,
+              help="'A B' shape names with ground truth in DATA/corres/*.vts: report their error while training.")
+@click.option("--val-every", default=500, show_default=True, type=click.IntRange(1), help="Steps between validations.")
 @common_options
 def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
-          w_contrast, checkpoint_every, cache_dir, device, quiet):
+          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
+    import os
+
     import torch
 
-    from .train import Trainer, TrainConfig, select_device, training_files
+    from .train import Trainer, TrainConfig, Validator, select_device, training_files, validation_pairs
 
     torch.set_num_threads(1)
+    from .io_maps import check_writable
+
+    check_writable(out)  # before the training, not after it
     files = training_files(data, split)
     cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
-                      weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast),
+                      weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
+                                   dirichlet=w_dirichlet),
                       checkpoint_every=checkpoint_every)
     con = _console()
     con.print(f"training on {len(files)} shapes, {steps} steps -> {out}")
@@ -154,6 +166,8 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
             if t0[0] is None:
                 t0[0] = (now, step)
             rate = (step - t0[0][1]) / max(now - t0[0][0], 1e-9)
+            if "val_error" in st:
+                click.echo(f"step {step}: validation error x100 {st['val_error']:.2f}", err=True)
             info = (f"loss {st['loss']:.2f} (bij {st['bij']:.2f} orth {st['orth']:.2f} "
                     f"couple {st['couple']:.2f} contrast {st['contrast']:.2f}) "
                     f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
@@ -161,8 +175,13 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
             if not con.is_terminal and not quiet and (step % 50 == 0 or step == steps):
                 click.echo(f"step {step}/{steps} {info}", err=True)  # a log line where no live bar shows
 
-        trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=select_device(device), resume=resume,
-                          on_step=on_step, log=con.print)
+        dev = select_device(device)
+        validator = None
+        if val_pairs:
+            root = data if os.path.isdir(os.path.join(data, "corres")) else os.path.dirname(data.rstrip("/"))
+            validator = Validator(validation_pairs(root, val_pairs), k, cache_dir, dev)
+        trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=dev, resume=resume,
+                          on_step=on_step, log=con.print, validator=validator, val_every=val_every)
         bar.update(task, completed=trainer.step)
         stats = trainer.run()
     learned = trainer.model.learned()
@@ -201,7 +220,7 @@ def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_js
     import numpy as np
     import torch
 
-    from .io_maps import write_map, write_text_atomic
+    from .io_maps import check_writable, write_map, write_text_atomic
     from .match import Matcher, batch_jobs, resolve_pairs, run_batch
     from .match import shard as take_shard
     from .train import select_device
@@ -215,6 +234,7 @@ def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_js
         if not out_dir:
             raise click.UsageError("--pairs needs --out-dir")
         todo = take_shard(resolve_pairs(pairs, data), shard)
+        check_writable(out_dir, folder=True)
         jobs_ = batch_jobs(todo, out_dir, "." + fmt, both)
         Matcher(**kwargs)  # fail early on a bad model, before forking workers
         con = _console()
@@ -240,6 +260,10 @@ def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_js
         raise click.UsageError("usage: fmatch match A B -o OUT (or --pairs FILE --out-dir DIR)")
     if os.path.splitext(out)[1].lower() not in (".txt", ".npy"):
         raise click.UsageError(f"-o {out}: use a .txt or .npy file")
+    root, ext = os.path.splitext(out)
+    for p in (out, root + "_ba" + ext if both else None, fmap):
+        if p:
+            check_writable(p)  # before the work, and so that no output is left without the others
     matcher = Matcher(**kwargs)
     with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
         res = matcher.match(meshes[0], meshes[1], both=both, partial=partial)
@@ -310,9 +334,12 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
     from rich.table import Table
 
     from . import evaluate as ev
-    from .io_maps import read_map, read_pairs
+    from .io_maps import check_writable, read_map, read_pairs
 
     geo_cache = cache_dir if geodesic == "exact" else None   # Dijkstra is cheaper than its cache
+    for p in (csv_path, plot):
+        if p:
+            check_writable(p)
     dataset = any(x is not None for x in (data, pairs, pred_dir))
     if dataset:
         if inputs or gt_a or gt_b or gt_kind:
@@ -393,6 +420,7 @@ def transfer_cmd(path_a, path_b, corr, out_dir, scalar, labels, cmap, png, quiet
     Writes OUT_DIR/b_<B>.ply (reference colours, or --scalar/--labels) and
     OUT_DIR/a_<A>.ply (vertex i of A takes the colour of vertex CORR[i] of B).
     """
+    from .io_maps import check_writable
     from .transfer import transfer as run_transfer
 
     _state["quiet"] = quiet
@@ -402,6 +430,7 @@ def transfer_cmd(path_a, path_b, corr, out_dir, scalar, labels, cmap, png, quiet
 
     if cmap not in matplotlib.colormaps:
         raise click.BadParameter(f"unknown colormap '{cmap}'", param_hint="--cmap")
+    check_writable(out_dir, folder=True)
     for p in run_transfer(path_a, path_b, corr, out_dir, scalar_path=scalar, labels_path=labels, png=png, cmap=cmap):
         click.echo(p)
 
@@ -425,6 +454,13 @@ def main(argv=None):
         sys.exit(130)
     except SystemExit:
         raise
+    except Exception as exc:  # a bug: still one line (FMATCH_DEBUG=1 shows the traceback)
+        if os.environ.get("FMATCH_DEBUG"):
+            raise
+        msg = (str(exc).splitlines() or [""])[0][:200]
+        click.echo(f"fmatch: error: internal error ({type(exc).__name__}: {msg}); "
+                   "rerun with FMATCH_DEBUG=1 for the traceback", err=True)
+        sys.exit(1)
     sys.exit(0)
 
 

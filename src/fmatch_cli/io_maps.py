@@ -64,19 +64,53 @@ def find_prediction(pred_dir: str, a: str, b: str):
 # ----------------------------------------------------------------------------- atomic writes
 
 
+def write_error(path, exc: OSError) -> InputError:
+    """The one-line error for an output that cannot be written."""
+    why = exc.strerror or type(exc).__name__
+    if isinstance(exc, (FileExistsError, NotADirectoryError)):
+        why = f"{exc.filename or 'a parent'} is a file, not a folder"
+    elif exc.filename and os.path.abspath(exc.filename) != os.path.abspath(path):
+        why += f": {exc.filename}"
+    return InputError(f"{path}: cannot write output ({why})")
+
+
+def check_writable(path, folder: bool = False) -> None:
+    """Fail early, before any work, if ``path`` (a file, or with ``folder`` a folder) cannot be
+    created: its nearest existing ancestor must be a writable folder. Creates nothing."""
+    path = os.fspath(path)
+    target = os.path.abspath(path)
+    if not folder and os.path.isdir(target):
+        raise InputError(f"{path}: cannot write output (is a directory)")
+    if folder and os.path.exists(target) and not os.path.isdir(target):
+        raise InputError(f"{path}: cannot write output ({path} is a file, not a folder)")
+    p = target if folder else os.path.dirname(target)
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    if not os.path.isdir(p):
+        raise InputError(f"{path}: cannot write output ({p} is a file, not a folder)")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write output (folder {p} is not writable)")
+
+
 def write_bytes_atomic(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and rename."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder and rename.
+    An OSError (unwritable or impossible location, full disk) becomes an InputError."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+    except OSError as exc:
+        raise write_error(path, exc) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise write_error(path, exc) from None
         raise
 
 
@@ -170,6 +204,30 @@ def _check_integral(path, arr, where, what="index"):
     return arr.astype(np.int64)
 
 
+def _check_npy_size(path):
+    """Refuse a header announcing more data than the file holds, before numpy allocates it."""
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as fh:
+            version = fmt.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = fmt.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, _, dtype = fmt.read_array_header_2_0(fh)
+            else:
+                return
+            start = fh.tell()
+    except Exception:  # a bad header: np.load reports it
+        return
+    if dtype.hasobject:
+        return
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    have = os.path.getsize(path) - start
+    if need > have:
+        _fail(path, f"truncated .npy file (header announces shape {tuple(shape)} of {dtype}, "
+                    f"{need} bytes, but the file holds {have})")
+
+
 def _load_npy(path):
     try:
         with open(path, "rb") as fh:
@@ -182,6 +240,7 @@ def _load_npy(path):
         _fail(path, f"cannot read file ({exc.strerror})")
     if magic != b"\x93NUMPY":
         _fail(path, "not a valid .npy file (no NumPy header)")
+    _check_npy_size(path)
     try:
         arr = np.load(path, allow_pickle=False)
     except FileNotFoundError:

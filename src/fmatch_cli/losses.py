@@ -97,12 +97,13 @@ def sample_shape(ops, s: int, generator=None) -> Sample:
 
 
 def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, tau=TAU,
-              partial_y: torch.Tensor | None = None, ops_x=None, ops_y=None, W_y=None):
+              partial_y: torch.Tensor | None = None, ops_x=None, ops_y=None):
     """Total loss and its terms for one pair (features (n, c) on all vertices).
 
     partial_y: diagonal target (k,) when Y is a partial shape (orthogonality of C_xy
     only on the part of X's spectrum Y covers); bijectivity then only on that block.
-    W_y: sparse stiffness of Y for the Dirichlet term (needs all of Y's rows).
+    ops_x, ops_y: the shapes' ShapeOps, needed for the Dirichlet term (all of Y's rows,
+    Y's stiffness; costs n_y x s).
     """
     w = dict(DEFAULT_WEIGHTS, **(weights or {}))
     fx, fy = F_x[smp_x.idx], F_y[smp_y.idx]
@@ -122,9 +123,8 @@ def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, 
         terms["orth"] = frob2(C_xy.T @ C_xy - D)
     terms["couple"] = coupling(C_xy, C_yx, Cpi_xy, Cpi_yx)
     terms["contrast"] = contrastive(Cpi_xx, Cpi_yy)
-    if w.get("dirichlet", 0) and W_y is not None and ops_x is not None:
-        Pi_full = soft_map(F_y, fx, tau)
-        terms["dirichlet"] = dirichlet(Pi_full, ops_x.xyz[smp_x.idx], W_y)
+    if w.get("dirichlet", 0) and ops_x is not None and ops_y is not None:
+        terms["dirichlet"] = dirichlet(soft_map(F_y, fx, tau), ops_x.xyz[smp_x.idx], ops_y.stiffness)
     total = sum(w[name] * val for name, val in terms.items())
     return total, terms
 

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from .checkpoint import read_checkpoint, save_checkpoint
-from .errors import FmatchError, InputError
+from .errors import CheckpointError, FmatchError, InputError
 from .losses import DEFAULT_WEIGHTS, pair_loss, sample_shape
 from .mesh import find_meshes
 from .nn.diffusion_net import ShapeOps
@@ -68,7 +68,8 @@ def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample:
     C_xy, C_yx = model.fmaps(F_x, F_y, ops_x, ops_y)
     smp_x = sample_shape(ops_x, sample, generator)
     smp_y = sample_shape(ops_y, sample, generator)
-    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, partial_y=partial_y)
+    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, partial_y=partial_y,
+                     ops_x=ops_x, ops_y=ops_y)
 
 
 def _lr_lambda(cfg: TrainConfig):
@@ -81,12 +82,62 @@ def _lr_lambda(cfg: TrainConfig):
     return f
 
 
+class Validator:
+    """Mean geodesic error x100 (no TTA) of a model on pairs with ground truth.
+
+    pairs: [(mesh_a, mesh_b, gt_a, gt_b)] paths; gt files are vertex lists (.vts 1-based).
+    """
+
+    def __init__(self, pairs, k: int, cache_dir=None, device="cpu"):
+        from .evaluate import GeodesicDistances
+        from .io_maps import read_vertex_list
+        from .mesh import load_mesh
+
+        self.items, geo, ops = [], {}, {}
+        for a, b, ga, gb in pairs:
+            for p in (a, b):
+                if p not in ops:
+                    mesh, shape, _ = load_shape(p, k, cache_dir)
+                    ops[p] = (mesh, ShapeOps.from_shape(shape, device))
+            if b not in geo:
+                mb = load_mesh(b)
+                geo[b] = GeodesicDistances(mb.vertices[mb.to_cleaned], mb.kept[mb.faces])
+            self.items.append((ops[a], ops[b], read_vertex_list(ga), read_vertex_list(gb), geo[b]))
+
+    def __call__(self, model) -> float:
+        from .evaluate import geodesic_errors
+        from .maps import to_original
+        from .match import network_p2p
+
+        model.eval()
+        errs = []
+        with torch.no_grad():
+            for (ma, oa), (mb, ob), ga, gb, geo in self.items:
+                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces)[0]
+                p2p = to_original(p2p.cpu().numpy(), ma, mb)
+                errs.append(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100)
+        model.train()
+        return float(np.mean(errs))
+
+
+def validation_pairs(data: str, pairs_file: str) -> list:
+    """'A B' names -> (DATA/off/A.off, DATA/off/B.off, DATA/corres/A.vts, DATA/corres/B.vts)."""
+    from .io_maps import read_pairs
+
+    out = []
+    for a, b in read_pairs(pairs_file):
+        out.append(tuple(os.path.join(data, sub, n + ext) for sub, n, ext in
+                         (("off", a, ".off"), ("off", b, ".off"), ("corres", a, ".vts"), ("corres", b, ".vts"))))
+    return out
+
+
 class Trainer:
     """Holds model, optimiser, schedule and RNGs; `run()` trains to cfg.steps."""
 
     def __init__(self, files, cfg: TrainConfig, out: str, cache_dir=None, device="cpu",
-                 resume: bool = False, on_step=None, log=print):
+                 resume: bool = False, on_step=None, log=print, validator=None, val_every: int = 500):
         self.cfg, self.out, self.device, self.on_step, self.log = cfg, out, torch.device(device), on_step, log
+        self.validator, self.val_every, self.val_history = validator, val_every, []
         self.names = [os.path.splitext(os.path.basename(f))[0] for f in files]
         self.ops = []
         for f in files:
@@ -107,15 +158,20 @@ class Trainer:
         obj = read_checkpoint(self.out)
         st = obj.get("train_state")
         if st is None:
-            raise FmatchError(f"{self.out}: checkpoint has no training state to resume from")
-        self.model.load_state_dict(obj["model"])
-        self.opt.load_state_dict(st["optimizer"])
-        self.sched.load_state_dict(st["scheduler"])
-        self.rng.bit_generator.state = json.loads(st["numpy_rng"])
-        self.gen.set_state(st["torch_gen"])
-        torch.set_rng_state(st["torch_rng"])
-        self.step = int(st["step"])
-        self.elapsed = float(st["elapsed"])
+            raise CheckpointError(f"{self.out}: checkpoint has no training state to resume from")
+        try:
+            self.model.load_state_dict(obj["model"])
+            self.opt.load_state_dict(st["optimizer"])
+            self.sched.load_state_dict(st["scheduler"])
+            self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+            self.gen.set_state(st["torch_gen"])
+            torch.set_rng_state(st["torch_rng"])
+            self.step = int(st["step"])
+            self.elapsed = float(st["elapsed"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            msg = f"missing {exc}" if isinstance(exc, KeyError) else (" ".join(str(exc).split()) or type(exc).__name__)[:160]
+            raise CheckpointError(f"{self.out}: cannot resume from this checkpoint ({msg}); was it written "
+                                  "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
 
     def save(self):
@@ -125,7 +181,7 @@ class Trainer:
         extra = dict(train=dict(steps=self.step, target_steps=self.cfg.steps, shapes=len(self.names),
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed,
-                                wall_seconds=round(self.elapsed, 1)))
+                                wall_seconds=round(self.elapsed, 1), validation=self.val_history))
         save_checkpoint(self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
     def train_step(self) -> dict:
@@ -161,6 +217,9 @@ class Trainer:
                 t0 = time.perf_counter()  # a SIGINT lands in `stop`: the step always completes
                 stats = self.train_step()
                 self.elapsed += time.perf_counter() - t0
+                if self.validator is not None and (self.step % self.val_every == 0 or self.step == self.cfg.steps):
+                    stats["val_error"] = self.validator(self.model)
+                    self.val_history.append((self.step, stats["val_error"]))
                 if self.on_step:
                     self.on_step(self.step, stats)
                 if time.perf_counter() - last_save > self.cfg.checkpoint_every:

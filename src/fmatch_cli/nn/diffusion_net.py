@@ -29,7 +29,7 @@ class ShapeOps:
     """Torch views of the per-shape operators the network, solver and losses use.
 
     mass (n,), evals (k,), evecs (n, k), evecs_trans (k, n), grad_x / grad_y (n, n)
-    sparse, wks (n, 128), xyz (n, 3) unit-area coordinates.
+    sparse, wks (n, 128), xyz (n, 3) unit-area coordinates, stiffness (n, n) sparse.
     """
 
     mass: torch.Tensor
@@ -40,6 +40,7 @@ class ShapeOps:
     grad_y: torch.Tensor
     wks: torch.Tensor
     xyz: torch.Tensor
+    stiffness: torch.Tensor | None = None          # (n, n) sparse W, for the Dirichlet term
     k_diff: int = 128
     evecs_diff: torch.Tensor | None = None        # (n, k_diff) contiguous, for diffusion
     evecs_trans_diff: torch.Tensor | None = None  # (k_diff, n)
@@ -62,7 +63,7 @@ class ShapeOps:
         return cls(mass=mass, evals=t(s.evals[:k]), evecs=evecs,
                    evecs_trans=(evecs * mass[:, None]).T.contiguous(),
                    grad_x=sparse_to_torch(s.grad_x, device), grad_y=sparse_to_torch(s.grad_y, device),
-                   wks=t(s.wks), xyz=t(s.vertices))
+                   wks=t(s.wks), xyz=t(s.vertices), stiffness=sparse_to_torch(s.stiffness, device))
 
 
 class LearnedTimeDiffusion(nn.Module):
