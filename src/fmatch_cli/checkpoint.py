@@ -92,7 +92,8 @@ def load_model(name_or_path: str | None, device="cpu") -> tuple[FMatchModel, dic
         model = FMatchModel(**cfg["model"])
         model.load_state_dict(obj["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        msg = f"missing {exc}" if isinstance(exc, KeyError) else (" ".join(str(exc).split()) or type(exc).__name__)[:160]
+        msg = " ".join(str(exc).split()) or type(exc).__name__  # all lines: torch's first one says little
+        msg = f"missing {exc}" if isinstance(exc, KeyError) else msg[:160]
         raise CheckpointError(f"{path}: checkpoint does not fit the model ({msg})") from None
     return model.to(device).eval(), cfg
 

@@ -169,7 +169,8 @@ class Trainer:
             self.step = int(st["step"])
             self.elapsed = float(st["elapsed"])
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            msg = f"missing {exc}" if isinstance(exc, KeyError) else (" ".join(str(exc).split()) or type(exc).__name__)[:160]
+            msg = " ".join(str(exc).split()) or type(exc).__name__  # all lines: torch's first one says little
+            msg = f"missing {exc}" if isinstance(exc, KeyError) else msg[:160]
             raise CheckpointError(f"{self.out}: cannot resume from this checkpoint ({msg}); was it written "
                                   "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
