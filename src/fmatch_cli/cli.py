@@ -198,6 +198,8 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
 @click.option("--tta-scope", type=click.Choice(["head", "all"]), default="head", show_default=True,
               help="Weights TTA adapts: the last block, output layer and solver (head), or all.")
+@click.option("--refine", default=0, show_default=True, type=click.IntRange(0),
+              help="ZoomOut refinement of the network's map from this many eigenfunctions (0: off).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
@@ -211,7 +213,7 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, refine, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -227,7 +229,8 @@ def match(meshes, out, model, method, tta, tta_scope, both, fmap, partial, as_js
 
     torch.set_num_threads(1)
     dev = str(select_device(device))
-    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope)
+    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
+                  refine=refine)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

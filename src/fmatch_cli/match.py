@@ -16,7 +16,7 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import fmap_to_p2p, laplacian_fmap, soft_spectral_map, to_original, zoomout
+from .maps import fmap_to_p2p, laplacian_fmap, p2p_to_fmap, soft_spectral_map, to_original, zoomout
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -86,9 +86,10 @@ class Matcher:
     """Loads a model once and matches many pairs (shared spectral cache)."""
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
-                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "head"):
+                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "head",
+                 refine: int = 0):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
-        self.tta_scope = tta_scope
+        self.tta_scope, self.refine = tta_scope, refine
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
@@ -124,7 +125,11 @@ class Matcher:
                 F_a, F_b = model.features(ops_a), model.features(ops_b)
                 p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces)
                 p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces)[0] if both else None
-            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **model.learned())
+                if self.refine:
+                    p2p_ab, C_ba = refine_zoomout(p2p_ab, ops_a, ops_b, self.refine)
+                    if both:
+                        p2p_ba = refine_zoomout(p2p_ba, ops_b, ops_a, self.refine)[0]
+            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, refine=self.refine, **model.learned())
             t["features"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
@@ -144,6 +149,14 @@ class Matcher:
         p2p_ab, C_ba = zoomout(C_ba0, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k_final)
         p2p_ba = zoomout(C_ab, ops_b.evecs, ops_a.evecs, ops_b.evecs_trans, k_final)[0] if both else None
         return C_ba, p2p_ab, p2p_ba
+
+
+def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 30):
+    """ZoomOut refinement of a point map: C_ba on the first k_start eigenfunctions of the map,
+    grown to the full basis in steps of `step`. Returns (p2p_ab, C_ba)."""
+    k_start = min(k_start, ops_a.evecs.shape[1])
+    C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k_start], ops_b.evecs[:, :k_start])
+    return zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, ops_a.evecs.shape[1], step=step)
 
 
 def mesh_area(mesh) -> float:

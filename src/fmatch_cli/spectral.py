@@ -62,58 +62,237 @@ class SpectralShape:
 
 
 def laplacian(vertices, faces, robust=False):
-    """Stiffness W (PSD, sparse) and lumped mass (n,) of a mesh or point cloud."""
+    """Stiffness W (PSD, sparse, symmetric) and lumped mass (n,) of a mesh or point cloud.
+
+    Cotangent W and Voronoi (mixed) lumped mass from libigl for manifold meshes;
+    the tufted mesh Laplacian or the point-cloud Laplacian of robust-laplacian
+    (Sharp & Crane 2020) for non-manifold meshes (robust=True) and point clouds.
+    """
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    if len(faces) == 0 or robust:
-        import robust_laplacian
+    n = len(v)
+    try:
+        if len(faces) == 0 or robust:
+            import robust_laplacian
 
-        if len(faces) == 0:
-            W, M = robust_laplacian.point_cloud_laplacian(v)
+            if len(faces) == 0:
+                W, M = robust_laplacian.point_cloud_laplacian(v, n_neighbors=int(min(30, n - 1)))
+            else:
+                W, M = robust_laplacian.mesh_laplacian(v, np.ascontiguousarray(faces, dtype=np.int64))
+            mass = np.asarray(M.diagonal()).ravel()
         else:
-            W, M = robust_laplacian.mesh_laplacian(v, np.ascontiguousarray(faces, dtype=np.int64))
-        mass = np.asarray(M.diagonal()).ravel()
-    else:
-        import igl
+            import igl
 
-        f = np.ascontiguousarray(faces, dtype=np.int64)
-        W = -igl.cotmatrix(v, f)
-        mass = np.asarray(igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_VORONOI).diagonal()).ravel()
-    W = sp.csr_matrix(W)
-    W = 0.5 * (W + W.T)
-    tiny = max(mass.mean() * 1e-8, 1e-30)
-    return W.tocsr(), np.maximum(mass, tiny)
+            f = np.ascontiguousarray(faces, dtype=np.int64)
+            W = -igl.cotmatrix(v, f)
+            mass = np.asarray(igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_VORONOI).diagonal()).ravel()
+    except (RuntimeError, ValueError) as exc:
+        raise InputError(f"cannot build the Laplacian ({str(exc).splitlines()[0][:100]})") from None
+    W = sp.csr_matrix(W, dtype=np.float64)
+    W = (0.5 * (W + W.T)).tocsr()
+    W.eliminate_zeros()
+    if not (np.all(np.isfinite(W.data)) and np.all(np.isfinite(mass))):
+        raise InputError("the Laplacian has non-finite entries (degenerate triangles?)")
+    tiny = max(float(mass.mean()) * 1e-8, 1e-300)
+    return W, np.maximum(mass, tiny)
 
 
-def normalise(vertices, faces, robust=False):
+def normalise(vertices, faces, robust=False, mass=None):
     """Centre (mass-weighted) and scale to unit total area; returns (v_unit, centre, scale)."""
-    _, mass = laplacian(vertices, faces, robust)
+    if mass is None:
+        _, mass = laplacian(vertices, faces, robust)
     centre = (mass[:, None] * vertices).sum(0) / mass.sum()
     scale = 1.0 / np.sqrt(mass.sum())
     return (vertices - centre) * scale, centre, float(scale)
 
 
-def eigenbasis(W, mass, k, shift=1e-2, tries=5):
-    """k smallest eigenpairs of W phi = lambda M phi by shift-invert; retry with larger shifts."""
+def _components_of(W):
+    from scipy.sparse.csgraph import connected_components
+
+    return connected_components(W, directed=False)
+
+
+def _dense_eigs(W, mass, k):
+    import scipy.linalg as sl
+
+    d = 1.0 / np.sqrt(mass)
+    A = W.toarray() * d[:, None] * d[None, :]
+    evals, y = sl.eigh(0.5 * (A + A.T), subset_by_index=(0, k - 1))
+    return evals, y * d[:, None]
+
+
+def _orthonormalise(Z, basis, rng, drop=1e-10):
+    """Orthonormalise the columns of Z (already orthogonal to `basis`) by Cholesky QR
+    twice; returns (Q, R) with Z = Q R. Directions that vanish (an invariant subspace
+    was reached) are replaced by random ones orthogonal to everything, with zero R rows."""
+    b = Z.shape[1]
+    G = Z.T @ Z
+    scale = np.sqrt(max(float(np.max(np.diag(G))), 1e-300))
+    try:
+        R = np.linalg.cholesky(0.5 * (G + G.T)).T
+        if np.min(np.abs(np.diag(R))) > 1e-7 * scale:
+            Q = np.linalg.solve(R.T, Z.T).T
+            G2 = Q.T @ Q
+            R2 = np.linalg.cholesky(0.5 * (G2 + G2.T)).T
+            return np.linalg.solve(R2.T, Q.T).T, R2 @ R
+    except np.linalg.LinAlgError:
+        pass
+    # rank-revealing path (rare): Householder QR, replace the tiny directions
+    Q, R = np.linalg.qr(Z)
+    bad = np.abs(np.diag(R)) <= drop * max(scale, 1e-300)
+    if bad.any():
+        R[bad, :] = 0.0
+        for i in np.flatnonzero(bad):
+            x = rng.standard_normal(Z.shape[0])
+            for _ in range(2):
+                x -= basis @ (basis.T @ x)
+                x -= Q @ (Q.T @ x)
+            Q[:, i] = x / np.linalg.norm(x)
+    return Q, R
+
+
+def block_lanczos(W, mass, k, sigma, solve, block=8, max_basis=None, tol=1e-8,
+                  max_solves=None, seed=0, locked=None):
+    """k smallest eigenpairs of W x = lambda M x (M = diag(mass)) by thick-restart block
+    Lanczos on the shift-invert operator (W + sigma M)^-1 M.
+
+    Works on the M^1/2-scaled problem, so the basis is Euclidean-orthonormal and all the
+    orthogonalisation is BLAS3 (ARPACK's single-vector reorthogonalisation is BLAS2 and
+    dominated the run time on large meshes). ``solve(B)`` applies (W + sigma M)^-1 to the
+    columns of B. ``locked``: known exact null vectors (n, c) (component indicators).
+    Convergence is tested after every block: ||OP x - mu x|| <= tol * mu for the k wanted
+    Ritz pairs. Raises RuntimeError when it does not converge within ``max_solves``.
+    """
+    n = W.shape[0]
+    b = int(block)
+    d = np.sqrt(mass)
+    rng = np.random.default_rng(seed)
+    if max_basis is None:
+        max_basis = 2 * k + 4 * b
+    mmax = int(min(max_basis, n - b))
+    if max_solves is None:
+        max_solves = 12 * k + 50 * b
+    Q = np.empty((n, mmax + b))
+    H = np.zeros((mmax + b, mmax + b))
+    p = 0
+    if locked is not None and locked.shape[1]:
+        Lq, _ = np.linalg.qr(locked * d[:, None])
+        p = Lq.shape[1]
+        Q[:, :p] = Lq
+        H[:p, :p] = np.eye(p) / sigma  # exact eigenvalue 0: mu = 1 / sigma
+    X0 = rng.standard_normal((n, b))
+    for _ in range(2):
+        X0 -= Q[:, :p] @ (Q[:, :p].T @ X0)
+    Q[:, p:p + b], _ = _orthonormalise(X0, Q[:, :p], rng)
+    j = p            # start of the block to expand next
+    restart_block = True  # the next block couples to every earlier vector
+    nsolve = 0
+    while True:
+        hi = j + b
+        Z = d[:, None] * solve(d[:, None] * Q[:, j:hi])
+        nsolve += b
+        if not np.all(np.isfinite(Z)):
+            raise RuntimeError("non-finite values in the shift-invert solve")
+        # local pass (the last two blocks: Lanczos), then one full pass; a third where the
+        # full pass still cancelled a lot (DGKS criterion)
+        lo = 0 if restart_block else max(0, j - b)
+        C = Q[:, lo:hi].T @ Z
+        Z -= Q[:, lo:hi] @ C
+        H[lo:hi, j:hi] = C
+        for _ in range(2):
+            before = np.linalg.norm(Z, axis=0)
+            C = Q[:, :hi].T @ Z
+            Z -= Q[:, :hi] @ C
+            H[:hi, j:hi] += C
+            if np.all(np.linalg.norm(Z, axis=0) > 0.7 * before):
+                break
+        restart_block = False
+        Qn, R = _orthonormalise(Z, Q[:, :hi], rng)
+        Q[:, hi:hi + b] = Qn
+        H[hi:hi + b, j:hi] = R
+        j = hi
+        if hi >= k + b or hi + b > mmax:
+            Hs = H[:hi, :hi]
+            mu, Y = np.linalg.eigh(0.5 * (Hs + Hs.T))
+            mu, Y = mu[::-1], Y[:, ::-1]
+            B = H[hi:hi + b, hi - b:hi] @ Y[hi - b:hi, :]
+            res = np.linalg.norm(B, axis=0)
+            if np.all(res[:k] <= tol * np.abs(mu[:k])) and hi >= k:
+                X = (Q[:, :hi] @ Y[:, :k]) / d[:, None]
+                return 1.0 / mu[:k] - sigma, X, nsolve
+            if nsolve >= max_solves:
+                raise RuntimeError(f"block Lanczos did not converge in {nsolve} solves")
+            if hi + b > mmax:  # thick restart: keep the best Ritz vectors
+                keep = min(max(k + (mmax - k) // 2, k + b), mmax - b)
+                Q[:, :keep] = Q[:, :hi] @ Y[:, :keep]
+                Q[:, keep:keep + b] = Q[:, hi:hi + b]
+                H[:] = 0.0
+                H[:keep, :keep] = np.diag(mu[:keep])
+                H[keep:keep + b, :keep] = B[:, :keep]
+                j = keep
+                restart_block = True
+
+
+def eigenbasis(W, mass, k, shift=1e-2, tries=5, method="block"):
+    """k smallest eigenpairs of W phi = lambda M phi (generalised, M = diag(mass)).
+
+    Shift-invert near 0 with a sparse LU of W + shift M (symmetric mode, no pivoting:
+    W + shift M is positive definite): block Lanczos (``method="block"``, default) or
+    ARPACK's eigsh (``method="arpack"``, also the last resort). On failure the shift
+    grows tenfold, ``tries`` times. Small problems use dense LAPACK. Eigenvalues are
+    clamped to >= 0, sorted; eigenvectors are M-orthonormal.
+    Exact null vectors (indicator functions of W's connected components) are locked in
+    up front, so many disconnected pieces do not stall the Krylov solver.
+    """
     n = W.shape[0]
     if k >= n:
         raise InputError(f"mesh has {n} vertices; need more than k={k} eigenfunctions (use a smaller --k)")
-    M = sp.diags(mass)
+    W = sp.csr_matrix(W)
+    ncomp, labels = _components_of(W)
+    block = 8
     last = None
-    for attempt in range(tries):
+    if n <= 1000 or n < 2 * k + 6 * block:
         try:
-            rng = np.random.default_rng(0)
-            evals, evecs = sla.eigsh(W, k=k, M=M, sigma=-shift, which="LM",
-                                     v0=rng.standard_normal(n), tol=1e-7)
+            evals, evecs = _dense_eigs(W, mass, k)
+            return _finish(evals, evecs, mass)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise InputError(f"eigen-solver failed ({exc}); is the mesh degenerate?") from None
+    M = sp.diags(mass)
+    locked = None
+    if ncomp > 1:
+        locked = np.zeros((n, min(ncomp, k)))
+        locked[np.arange(n), labels] = 1.0 if ncomp <= k else 0.0
+        if ncomp > k:  # more pieces than eigenpairs: every eigenvalue is 0
+            ind = np.zeros((n, k))
+            sel = labels < k
+            ind[np.flatnonzero(sel), labels[sel]] = 1.0
+            return _finish(np.zeros(k), ind, mass)
+    for attempt in range(tries):
+        use = "arpack" if (method == "arpack" or attempt == tries - 1) else "block"
+        try:
+            lu = sla.splu((W + shift * M).tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.0,
+                          options=dict(SymmetricMode=True))
+            if use == "block":
+                evals, evecs, _ = block_lanczos(W, mass, k, shift, lu.solve, block=block,
+                                                locked=locked, seed=attempt)
+            else:
+                op = sla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
+                evals, evecs = sla.eigsh(W, k=k, M=M, sigma=-shift, which="LM", OPinv=op,
+                                         v0=np.random.default_rng(attempt).standard_normal(n),
+                                         tol=1e-8)
             if np.all(np.isfinite(evals)) and np.all(np.isfinite(evecs)):
-                order = np.argsort(evals)
-                evals, evecs = np.maximum(evals[order], 0.0), evecs[:, order]
-                # renormalise in the M inner product (eigsh's is already close)
-                norms = np.sqrt((evecs * evecs * mass[:, None]).sum(0))
-                return evals, evecs / norms
-        except (RuntimeError, sla.ArpackError, sla.ArpackNoConvergence, ValueError) as exc:
+                return _finish(evals, evecs, mass)
+            last = "non-finite eigenpairs"
+        except (RuntimeError, np.linalg.LinAlgError, sla.ArpackError, ValueError) as exc:
             last = exc
         shift *= 10.0
     raise InputError(f"eigen-solver failed after {tries} shifts ({last}); is the mesh degenerate?")
+
+
+def _finish(evals, evecs, mass):
+    order = np.argsort(evals, kind="stable")
+    evals, evecs = np.maximum(evals[order], 0.0), evecs[:, order]
+    norms = np.sqrt((evecs * evecs * mass[:, None]).sum(0))
+    return evals, evecs / np.maximum(norms, 1e-300)
 
 
 def vertex_normals(vertices, faces):
@@ -122,9 +301,9 @@ def vertex_normals(vertices, faces):
     if len(faces):
         fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
                       vertices[faces[:, 2]] - vertices[faces[:, 0]])
-        vn = np.zeros((n, 3))
-        for c in range(3):
-            np.add.at(vn, faces[:, c], fn)
+        idx = faces.reshape(-1)
+        rep = np.repeat(fn, 3, axis=0)
+        vn = np.stack([np.bincount(idx, rep[:, c], n) for c in range(3)], axis=1)
     else:
         vn = _pca_normals(vertices)
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
@@ -151,7 +330,9 @@ def _pca_normals(vertices, k=30):
 
 
 def tangent_frames(normals):
-    """Per-vertex orthonormal tangent basis (basis_x, basis_y), each (n, 3)."""
+    """Per-vertex orthonormal tangent basis (basis_x, basis_y), each (n, 3), as DiffusionNet:
+    x is the projection of (1, 0, 0) (or (0, 1, 0) near it) onto the tangent plane,
+    y = normal x basis_x."""
     ref = np.zeros_like(normals)
     ref[:, 0] = 1.0
     close = np.abs(normals[:, 0]) > 0.9
@@ -162,38 +343,50 @@ def tangent_frames(normals):
     return bx, by
 
 
+def _sym_unique(src, dst, n):
+    """Unique directed pairs of both orientations of the edges (src, dst), i != j."""
+    a = np.concatenate([src, dst]).astype(np.int64)
+    b = np.concatenate([dst, src]).astype(np.int64)
+    key = np.unique(a * np.int64(n) + b)
+    s, t = key // n, key % n
+    keep = s != t
+    return np.stack([s[keep], t[keep]])
+
+
 def edges_of(vertices, faces, k_nn=30):
-    """Directed edge list (2, E): mesh edges, or a kNN graph for a point cloud."""
+    """Directed edge list (2, E), both orientations: mesh edges, or a kNN graph for a
+    point cloud."""
+    n = len(vertices)
     if len(faces):
-        e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-        e = np.unique(np.concatenate([e, e[:, ::-1]]), axis=0)
-        return e.T
+        f = np.asarray(faces, dtype=np.int64)
+        return _sym_unique(f.reshape(-1), f[:, [1, 2, 0]].reshape(-1), n)
     nbr = _knn(vertices, k_nn)
-    src = np.repeat(np.arange(len(vertices)), nbr.shape[1])
-    e = np.stack([src, nbr.ravel()], 1)
-    e = np.unique(np.concatenate([e, e[:, ::-1]]), axis=0)
-    return e.T
+    src = np.repeat(np.arange(n), nbr.shape[1])
+    return _sym_unique(src, nbr.ravel(), n)
 
 
 def gradient_operators(vertices, faces, normals=None, eps=1e-5):
     """Sparse tangent gradient operators (grad_x, grad_y), each (n, n).
 
-    For a function f, (grad_x f)[i], (grad_y f)[i] are the components, in vertex i's
-    tangent frame, of the least-squares gradient fitted to f_j - f_i over its edges.
+    As DiffusionNet's build_grad: for a function f, (grad_x f)[i], (grad_y f)[i] are the
+    components, in vertex i's tangent frame, of the least-squares gradient fitted to
+    f_j - f_i over the edges (i, j) projected onto that frame. The 2x2 normal equations
+    are regularised by eps * trace (relative, so the result does not depend on the mesh
+    resolution; DiffusionNet uses an absolute 1e-5).
     """
-    n = len(vertices)
+    v = np.asarray(vertices, dtype=np.float64)
+    n = len(v)
     if normals is None:
-        normals = vertex_normals(vertices, faces)
+        normals = vertex_normals(v, faces)
     bx, by = tangent_frames(normals)
-    src, dst = edges_of(vertices, faces)
-    d = vertices[dst] - vertices[src]
-    ex = (d * bx[src]).sum(1)
-    ey = (d * by[src]).sum(1)
-    # per-vertex normal equations sum_j e_j e_j^T (2x2), regularised
+    src, dst = edges_of(v, faces)
+    dvec = v[dst] - v[src]
+    ex = np.einsum("ij,ij->i", dvec, bx[src])
+    ey = np.einsum("ij,ij->i", dvec, by[src])
     a = np.bincount(src, ex * ex, n)
     b = np.bincount(src, ex * ey, n)
     c = np.bincount(src, ey * ey, n)
-    reg = eps * (a + c + 1e-12)
+    reg = eps * (a + c) + 1e-300
     a, c = a + reg, c + reg
     det = a * c - b * b
     ia, ib, ic = c / det, -b / det, a / det
@@ -207,16 +400,28 @@ def gradient_operators(vertices, faces, normals=None, eps=1e-5):
 
 
 def wks(evals, evecs, n_descr=N_WKS, n_eig=128, variance=6.0, mass=None):
-    """Wave kernel signature (n, n_descr) from the eigenpairs (the first, ~0, is skipped)."""
-    ev = np.maximum(evals[1:n_eig], 1e-12)
-    phi2 = evecs[:, 1:n_eig] ** 2
-    log_ev = np.log(ev)
-    e_min, e_max = log_ev[0], log_ev[-1]
+    """Wave kernel signature (n, n_descr) from the first n_eig eigenpairs (Aubry et al. 2011,
+    log-energy grid as in URSSM); the (near-)zero eigenvalues of constant / piecewise-constant
+    functions are skipped. With ``mass``, each channel is scaled to unit L2(M) norm."""
+    evals = np.asarray(evals, dtype=np.float64)[:n_eig]
+    evecs = np.asarray(evecs, dtype=np.float64)[:, :n_eig]
+    thresh = max(1e-5, 1e-8 * float(evals.max(initial=0.0)))
+    keep = evals > thresh
+    if not keep.any():  # no non-constant eigenfunction: a flat signature
+        return np.ones((evecs.shape[0], n_descr)) / np.sqrt(max(float(np.sum(mass)), 1e-300)
+                                                             if mass is not None else 1.0)
+    log_ev = np.log(evals[keep])
+    phi2 = evecs[:, keep] ** 2
+    e_min, e_max = float(log_ev.min()), float(log_ev.max())
     sigma = variance * (e_max - e_min) / n_descr
+    if sigma <= 1e-6:  # one distinct eigenvalue
+        sigma = 1.0
     e_min, e_max = e_min + 2 * sigma, e_max - 2 * sigma
+    if e_max < e_min:
+        e_min = e_max = 0.5 * (e_min + e_max)
     energy = np.linspace(e_min, e_max, n_descr)
     coefs = np.exp(-((energy[:, None] - log_ev[None, :]) ** 2) / (2 * sigma ** 2))
-    desc = phi2 @ coefs.T / coefs.sum(1)[None, :]
+    desc = phi2 @ (coefs / np.maximum(coefs.sum(1, keepdims=True), 1e-300)).T
     if mass is not None:  # unit L2(M) norm per channel: comparable across shapes
         desc = desc / np.sqrt((mass[:, None] * desc ** 2).sum(0, keepdims=True) + 1e-30)
     return desc
@@ -226,22 +431,35 @@ def wks(evals, evecs, n_descr=N_WKS, n_eig=128, variance=6.0, mass=None):
 
 
 def compute_spectral(mesh: Mesh, k: int = 200) -> SpectralShape:
-    """Full spectral stage for a validated mesh (no caching)."""
+    """Full spectral stage for a validated mesh (no caching).
+
+    The Laplacian is built once: cotangent (and robust) stiffness is scale invariant and
+    the lumped mass scales with the area, so the unit-area operators follow exactly.
+    """
     robust = mesh.needs_robust_laplacian
     if k >= mesh.n_vertices:
         raise InputError(f"{mesh.path}: mesh has {mesh.n_vertices} vertices; need more than "
                          f"k={k} eigenfunctions (use a smaller --k)")
-    v, centre, scale = normalise(mesh.vertices, mesh.faces, robust)
-    W, mass = laplacian(v, mesh.faces, robust)
+    try:
+        W, mass0 = laplacian(mesh.vertices, mesh.faces, robust)
+    except InputError as exc:
+        raise InputError(f"{mesh.path}: {exc}") from None
+    v, centre, scale = normalise(mesh.vertices, mesh.faces, robust, mass=mass0)
+    mass = mass0 * scale ** 2
     try:
         evals, evecs = eigenbasis(W, mass, k)
     except InputError as exc:
         raise InputError(f"{mesh.path}: {exc}") from None
     gx, gy = gradient_operators(v, mesh.faces)
-    desc = wks(evals, evecs, mass=mass)
     f32 = np.float32
+    evecs32 = evecs.astype(f32)
+    evals32 = evals.astype(f32)
+    mass32 = mass.astype(f32)
+    # WKS from the stored (float32) eigenpairs, so a cache entry truncated to fewer
+    # eigenpairs gives exactly what a fresh computation gives
+    desc = wks(evals32, evecs32, mass=mass32.astype(np.float64))
     return SpectralShape(
-        vertices=v.astype(f32), faces=mesh.faces.astype(np.int64), mass=mass.astype(f32),
-        evals=evals.astype(f32), evecs=evecs.astype(f32), grad_x=gx.astype(f32),
+        vertices=v.astype(f32), faces=mesh.faces.astype(np.int64), mass=mass32,
+        evals=evals32, evecs=evecs32, grad_x=gx.astype(f32),
         grad_y=gy.astype(f32), stiffness=W.astype(f32), wks=desc.astype(f32),
         centre=centre.astype(np.float64), scale=scale)
