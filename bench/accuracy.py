@@ -140,6 +140,8 @@ def main():
     ap.add_argument("--zoomout-pairs", type=int, default=10 ** 9)
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--no-markdown", action="store_true")
+    ap.add_argument("--methods", default="network,tta,zoomout",
+                    help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -150,7 +152,12 @@ def main():
     from fmatch_cli.cache import default_cache_dir
 
     cache = args.cache_dir or default_cache_dir()
+    methods = set(args.methods.split(","))
+    res_path = os.path.join(HERE, "results", "accuracy.json")
     results = {}
+    if os.path.exists(res_path):
+        with open(res_path) as fh:
+            results = json.load(fh)
     names = []
     for ds in args.datasets.split(","):
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
@@ -158,14 +165,15 @@ def main():
         pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
         model = "smal" if ds == "smal" and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust"
-        rows = {}
+        rows = results.get(ds, {})
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
-        rows[f"fmatch ({model} model), no TTA"] = run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA")
-        if args.tta > 0 and args.tta_pairs > 0:
+        if "network" in methods:
+            rows[f"fmatch ({model} model), no TTA"] = run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA")
+        if "tta" in methods and args.tta > 0 and args.tta_pairs > 0:
             sub = subset(pairs, args.tta_pairs)
             rows[f"fmatch ({model} model), TTA {args.tta}"] = run(Matcher(model, tta=args.tta, cache_dir=cache),
                                                                   sub, "TTA")
-        if args.zoomout_pairs > 0:
+        if "zoomout" in methods and args.zoomout_pairs > 0:
             rows["zoomout baseline (WKS + ZoomOut)"] = run(Matcher(method="zoomout", cache_dir=cache),
                                                            subset(pairs, args.zoomout_pairs), "zoomout")
         if ds in PAPER:
@@ -174,7 +182,7 @@ def main():
             rows["paper's ZoomOut"] = {"quoted": PAPER_ZOOMOUT[ds]}
         results[ds] = rows
         os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-        with open(os.path.join(HERE, "results", "accuracy.json"), "w") as fh:
+        with open(res_path, "w") as fh:
             json.dump(results, fh, indent=1)
     if not args.no_markdown:
         cmd = "python bench/accuracy.py " + " ".join(sys.argv[1:])

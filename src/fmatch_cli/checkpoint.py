@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 
 import torch
 
@@ -20,24 +19,10 @@ SHIPPED = {"faust": "faust.pt", "smal": "smal.pt"}
 
 
 def atomic_torch_save(obj, path: str) -> None:
-    from .io_maps import write_error
+    from .io_maps import atomic_output
 
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
-    except OSError as exc:
-        raise write_error(path, exc) from None
-    os.close(fd)
-    try:
+    with atomic_output(path, ".pt") as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise write_error(path, exc) from None
-        raise
 
 
 def save_checkpoint(path, model: FMatchModel, k: int, extra: dict | None = None, train_state: dict | None = None):

@@ -20,6 +20,7 @@ see `pair_output_name`.
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import tempfile
@@ -92,19 +93,25 @@ def check_writable(path, folder: bool = False) -> None:
         raise InputError(f"{path}: cannot write output (folder {p} is not writable)")
 
 
-def write_bytes_atomic(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and rename.
-    An OSError (unwritable or impossible location, full disk) becomes an InputError."""
+@contextlib.contextmanager
+def atomic_output(path, suffix: str | None = None):
+    """Yield a temporary file path beside ``path``; when the block succeeds it is renamed to
+    ``path`` (permissions as the umask gives), otherwise removed. An OSError (unwritable or
+    impossible location, full disk) becomes a one-line InputError."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
+    suffix = os.path.splitext(path)[1] if suffix is None else suffix
     try:
         os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
+        os.close(fd)
     except OSError as exc:
         raise write_error(path, exc) from None
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException as exc:
         if os.path.exists(tmp):
@@ -112,6 +119,13 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
         if isinstance(exc, OSError):
             raise write_error(path, exc) from None
         raise
+
+
+def write_bytes_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and rename."""
+    with atomic_output(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
 
 
 def write_text_atomic(path: str, text: str) -> None:
