@@ -1,8 +1,13 @@
 """Content-addressed cache of `SpectralShape` (atomic writes, versioned, corruption-safe).
 
-Key: sha256 of the cleaned vertex and face bytes, k, the Laplacian type and
-FORMAT_VERSION; never the file name. Entries are uncompressed .npz files written
-to a temporary file and renamed, loaded with allow_pickle=False.
+Key: sha256 of the cleaned vertex and face bytes, the Laplacian type and
+FORMAT_VERSION; never the file name, nor k: an entry holds the eigenpairs of the
+largest k computed so far, a request for fewer slices it, one for more recomputes
+and replaces it. Entries are uncompressed .npz files written to a temporary file
+in the same folder and renamed over the old one (atomic, so concurrent writers and
+readers never see a partial file), loaded with allow_pickle=False. An entry that
+cannot be read back (truncated, garbage, other version, inconsistent arrays) is
+reported once per process with a warning and recomputed.
 """
 from __future__ import annotations
 
@@ -10,7 +15,6 @@ import hashlib
 import os
 import tempfile
 import warnings as _warnings
-import zipfile
 
 import numpy as np
 import scipy.sparse as sp
@@ -18,7 +22,8 @@ import scipy.sparse as sp
 from .mesh import Mesh
 from .spectral import N_WKS, SpectralShape, compute_spectral
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_WARNED: set = set()
 _DENSE = ("vertices", "faces", "mass", "evals", "evecs", "wks", "centre")
 _SPARSE = ("grad_x", "grad_y", "stiffness")
 
@@ -49,6 +54,8 @@ def save_npz_atomic(path: str, arrays: dict) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
+            fh.flush()
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -67,6 +74,8 @@ def _pack(s: SpectralShape) -> dict:
 
 
 def _unpack(z) -> SpectralShape:
+    if not hasattr(z, "files"):
+        raise ValueError("not an npz archive")
     if int(z["format_version"]) != FORMAT_VERSION:
         raise ValueError("other format version")
     kw = {name: z[name] for name in _DENSE}
@@ -75,9 +84,15 @@ def _unpack(z) -> SpectralShape:
         kw[name] = sp.csr_matrix((z[name + "_data"], z[name + "_indices"], z[name + "_indptr"]), shape=(n, n))
     kw["scale"] = float(z["scale"])
     s = SpectralShape(**kw)
-    if s.evecs.shape != (n, s.k) or s.mass.shape != (n,) or s.wks.shape[0] != n:
+    k = s.k
+    if (s.vertices.shape != (n, 3) or s.evecs.shape != (n, k) or s.evals.shape != (k,)
+            or s.mass.shape != (n,) or s.wks.shape != (n, N_WKS) or s.faces.ndim != 2
+            or s.centre.shape != (3,)):
         raise ValueError("inconsistent shapes")
-    if not (np.isfinite(s.evecs).all() and np.isfinite(s.evals).all()):
+    if s.faces.size and (s.faces.min() < 0 or s.faces.max() >= n):
+        raise ValueError("face indices out of range")
+    if not (np.isfinite(s.evecs).all() and np.isfinite(s.evals).all() and np.isfinite(s.mass).all()
+            and np.isfinite(s.wks).all()):
         raise ValueError("non-finite values")
     return s
 
@@ -96,16 +111,30 @@ class SpectralCache:
     def path_for(self, mesh: Mesh) -> str:
         return os.path.join(self.cache_dir, mesh_key(mesh) + ".npz")
 
-    def load(self, path: str, k: int):
+    def load(self, path: str, k: int, mesh: Mesh | None = None):
+        """The entry at `path` sliced to k eigenpairs, or None (missing, too few
+        eigenpairs, or unreadable: then warned once and left to be overwritten)."""
         if not os.path.exists(path):
             return None
         try:
-            with np.load(path, allow_pickle=False) as z:
-                s = _unpack(z)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            _warnings.warn(f"cache entry {os.path.basename(path)} is corrupt ({type(exc).__name__}); recomputing")
+            with open(path, "rb") as fh:  # our handle: np.load leaks its own on errors
+                z = np.load(fh, allow_pickle=False)
+                try:
+                    s = _unpack(z)
+                finally:
+                    if hasattr(z, "close"):
+                        z.close()
+            if mesh is not None and (s.n_vertices != mesh.n_vertices or s.faces.shape != mesh.faces.shape):
+                raise ValueError("entry does not match the mesh")
+        except FileNotFoundError:  # removed since the check: a plain miss
             return None
-        if s.k < k or (s.k != k and k < N_WKS):  # WKS depends on k below N_WKS
+        except Exception as exc:  # any unreadable entry: zip, npy, pickle or shape errors
+            if path not in _WARNED:
+                _WARNED.add(path)
+                _warnings.warn(f"cache entry {path} is corrupt ({type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0][:60] if str(exc) else ''}); recomputing")
+            return None
+        if s.k < k:
             return None
         return truncate(s, k)
 
@@ -114,7 +143,7 @@ class SpectralCache:
         if self.cache_dir is None:
             return compute_spectral(mesh, k)
         path = self.path_for(mesh)
-        s = self.load(path, k)
+        s = self.load(path, k, mesh)
         if s is not None:
             self.last_hit = True
             return s
@@ -127,9 +156,19 @@ class SpectralCache:
 
 
 def truncate(s: SpectralShape, k: int) -> SpectralShape:
-    """The same shape with only its first k eigenpairs (WKS is kept as computed)."""
+    """The same shape with only its first k eigenpairs.
+
+    The WKS uses the first min(k, 128) eigenpairs, so below 128 it is recomputed from
+    the kept ones: the result equals what `compute_spectral(mesh, k)` stores.
+    """
     if s.k == k:
         return s
     from dataclasses import replace
 
-    return replace(s, evals=s.evals[:k], evecs=np.ascontiguousarray(s.evecs[:, :k]))
+    from .spectral import wks
+
+    evals, evecs = s.evals[:k], np.ascontiguousarray(s.evecs[:, :k])
+    desc = s.wks
+    if k < N_WKS:
+        desc = wks(evals, evecs, mass=s.mass.astype(np.float64)).astype(np.float32)
+    return replace(s, evals=evals, evecs=evecs, wks=desc)

@@ -76,7 +76,13 @@ def cli():
               help="Parallel worker processes.")
 @common_options
 def preprocess(paths, k, jobs, cache_dir, device, quiet):
-    """Compute and cache the spectral data of meshes (files or folders)."""
+    """Compute and cache the spectral data of meshes (files or folders).
+
+    The result table goes to stdout; progress (on a terminal), warnings and one
+    error line per failed file go to stderr. Exit 3 when every file is bad input,
+    5 when only some failed.
+    """
+    from rich.console import Console
     from rich.table import Table
 
     from .mesh import find_meshes
@@ -85,7 +91,7 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
     files = find_meshes(paths)
     if not files:
         raise FmatchError("no mesh files found in " + ", ".join(paths))
-    with progress(quiet) as bar:
+    with progress(quiet or not sys.stderr.isatty()) as bar:
         task = bar.add_task("preprocess", total=len(files), info="")
 
         def done(row):
@@ -99,16 +105,20 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
             _showwarning(w, None, None, None)
         if r["error"]:
             failed.append(r)
-            table.add_row(r["path"], "-", "-", f"{r['seconds']:.2f}", "[red]error[/red]")
+            table.add_row(r["path"], "-", "-", f"{r['seconds']:.2f}", "error")
         else:
             table.add_row(r["path"], str(r["vertices"]), str(r["faces"]), f"{r['seconds']:.2f}",
                           "hit" if r["hit"] else "computed")
-    _console().print(table)
+    if not quiet:
+        out = Console()
+        if not out.is_terminal:  # piped: wide enough that paths are never cut
+            out = Console(width=max(100, max(len(r["path"]) for r in rows) + 60))
+        out.print(table)
     for r in failed:
         click.echo(f"fmatch: error: {r['error']}", err=True)
     if failed:
         if len(files) == 1:
-            sys.exit(failed[0].get("code", 3))
+            sys.exit(failed[0].get("code", 3) or 3)
         sys.exit(5 if len(failed) < len(files) else 3)
 
 

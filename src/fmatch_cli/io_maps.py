@@ -231,8 +231,8 @@ def _check_npy_size(path):
             else:
                 return
             start = fh.tell()
-    except Exception:  # a bad header: np.load reports it
-        return
+    except Exception as exc:  # numpy's header parser raises ValueError, SyntaxError, TokenError...
+        _fail(path, f"not a valid .npy file (corrupt header: {type(exc).__name__})")
     if dtype.hasobject:
         return
     need = int(np.prod(shape, dtype=object)) * dtype.itemsize

@@ -645,7 +645,9 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
             lost = np.flatnonzero(remap < 0)
             to_cleaned[lost] = cKDTree(v).query(verts[lost])[1]
     if len(v) < min_vertices:
-        _fail(path, f"mesh has {len(v)} usable vertices; at least {min_vertices} are needed")
+        merged = f" after merging {n0 - len(v)} duplicate points" if point_cloud and len(v) < n0 else ""
+        _fail(path, f"mesh has {len(v)} usable vertices{merged}; at least {min_vertices} are needed"
+                    + (f" for k={min_vertices - 1} eigenfunctions (use a smaller --k)" if min_vertices > 3 else ""))
     if np.ptp(v, axis=0).max() <= 0:
         _fail(path, "all vertices coincide")
     if point_cloud:
@@ -686,7 +688,10 @@ def load_mesh(path, min_vertices: int = 3) -> Mesh:
 
 
 def find_meshes(paths) -> list:
-    """Expand files and folders into a sorted list of mesh files."""
+    """Expand files and folders into a list of mesh files (a folder's entries with a mesh
+    extension, sorted by name; anything named explicitly is kept as given, so a missing
+    file, or a folder inside a folder that is named like a mesh, is reported by
+    `load_mesh`)."""
     out = []
     for p in paths:
         p = os.fspath(p)

@@ -1,19 +1,28 @@
 """The cached spectral stage for many files: `fmatch preprocess`, and shape loading."""
 from __future__ import annotations
 
+import multiprocessing
 import time
+import traceback
 import warnings
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from .cache import SpectralCache
-from .errors import FmatchError
+from .errors import FmatchError, InputError
 from .mesh import Mesh, load_mesh
 from .spectral import SpectralShape
 
 
 def load_shape(path, k: int = 200, cache_dir: str | None = None) -> tuple[Mesh, SpectralShape, bool]:
-    """Read, validate and preprocess one mesh; returns (mesh, spectral, cache_hit)."""
-    mesh = load_mesh(path, min_vertices=k + 1)
+    """Read, validate and preprocess one mesh; returns (mesh, spectral, cache_hit).
+
+    The mesh's repair warnings are issued with `warnings.warn` (prefixed by the path).
+    InputError when the file is bad or has no more than k usable vertices.
+    """
+    mesh = load_mesh(path)
+    if mesh.n_vertices <= k:
+        raise InputError(f"{path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
+                         f"are needed for k={k} eigenfunctions (use a smaller --k)")
     for w in mesh.warnings:
         warnings.warn(f"{path}: {w}")
     cache = SpectralCache(cache_dir)
@@ -24,34 +33,56 @@ def load_shape(path, k: int = 200, cache_dir: str | None = None) -> tuple[Mesh, 
 def _one(args):
     path, k, cache_dir = args
     t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
             mesh, shape, hit = load_shape(path, k, cache_dir)
-        return dict(path=path, vertices=mesh.n_vertices, faces=int(mesh.faces.shape[0]),
-                    seconds=time.perf_counter() - t0, hit=hit, error=None,
-                    warnings=[str(w.message) for w in caught])
-    except FmatchError as exc:
-        return dict(path=path, error=str(exc), seconds=time.perf_counter() - t0, warnings=[])
+        except FmatchError as exc:
+            return dict(path=path, error=str(exc), code=exc.exit_code,
+                        seconds=time.perf_counter() - t0, warnings=[str(w.message) for w in caught])
+        except MemoryError:
+            return dict(path=path, error=f"{path}: out of memory", code=1,
+                        seconds=time.perf_counter() - t0, warnings=[str(w.message) for w in caught])
+        except Exception as exc:  # a bug: report it on this file, go on with the others
+            last = traceback.extract_tb(exc.__traceback__)[-1]
+            return dict(path=path, code=1, seconds=time.perf_counter() - t0,
+                        error=f"{path}: internal error ({type(exc).__name__}: {str(exc)[:100]} "
+                              f"at {last.name}:{last.lineno})",
+                        warnings=[str(w.message) for w in caught])
+    return dict(path=path, vertices=mesh.n_vertices, faces=int(mesh.faces.shape[0]),
+                seconds=time.perf_counter() - t0, hit=hit, error=None, code=0,
+                warnings=[str(w.message) for w in caught])
 
 
 def preprocess_files(paths, k=200, cache_dir=None, jobs=1, on_done=None) -> list[dict]:
     """Preprocess each file into the cache; one result row per file, in input order.
 
+    A row has path, seconds, warnings, error (None or the one-line message) and code
+    (0, or the exit code the error maps to); successful rows also vertices, faces, hit.
     A file that fails gives a row with ``error`` set; the others still run.
-    ``on_done(row)`` is called as each file finishes (for progress bars).
+    ``on_done(row)`` is called as each file finishes (for progress bars). With
+    jobs > 1 the files run in that many worker processes (spawned, so safe alongside
+    threads such as a progress bar's).
     """
     tasks = [(p, k, cache_dir) for p in paths]
-    rows = {}
+    rows = [None] * len(tasks)
     if jobs <= 1 or len(tasks) <= 1:
-        for t in tasks:
-            rows[t[0]] = r = _one(t)
+        for i, t in enumerate(tasks):
+            rows[i] = r = _one(t)
             if on_done:
                 on_done(r)
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
-            for r in ex.map(_one, tasks):
-                rows[r["path"]] = r
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as ex:
+            futures = {ex.submit(_one, t): i for i, t in enumerate(tasks)}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    r = fut.result()
+                except Exception as exc:  # a worker died (killed, out of memory)
+                    r = dict(path=tasks[i][0], error=f"{tasks[i][0]}: worker failed ({type(exc).__name__})",
+                             code=1, seconds=0.0, warnings=[])
+                rows[i] = r
                 if on_done:
                     on_done(r)
-    return [rows[p] for p in paths]
+    return rows

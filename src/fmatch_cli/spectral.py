@@ -130,10 +130,10 @@ def _orthonormalise(Z, basis, rng, drop=1e-10):
     try:
         R = np.linalg.cholesky(0.5 * (G + G.T)).T
         if np.min(np.abs(np.diag(R))) > 1e-7 * scale:
-            Q = np.linalg.solve(R.T, Z.T).T
+            Q = Z @ np.linalg.inv(R)
             G2 = Q.T @ Q
             R2 = np.linalg.cholesky(0.5 * (G2 + G2.T)).T
-            return np.linalg.solve(R2.T, Q.T).T, R2 @ R
+            return Q @ np.linalg.inv(R2), R2 @ R
     except np.linalg.LinAlgError:
         pass
     # rank-revealing path (rare): Householder QR, replace the tiny directions
@@ -151,39 +151,35 @@ def _orthonormalise(Z, basis, rng, drop=1e-10):
 
 
 def block_lanczos(W, mass, k, sigma, solve, block=8, max_basis=None, tol=1e-8,
-                  max_solves=None, seed=0, locked=None):
+                  max_solves=None, seed=0):
     """k smallest eigenpairs of W x = lambda M x (M = diag(mass)) by thick-restart block
     Lanczos on the shift-invert operator (W + sigma M)^-1 M.
 
     Works on the M^1/2-scaled problem, so the basis is Euclidean-orthonormal and all the
     orthogonalisation is BLAS3 (ARPACK's single-vector reorthogonalisation is BLAS2 and
     dominated the run time on large meshes). ``solve(B)`` applies (W + sigma M)^-1 to the
-    columns of B. ``locked``: known exact null vectors (n, c) (component indicators).
-    Convergence is tested after every block: ||OP x - mu x|| <= tol * mu for the k wanted
-    Ritz pairs. Raises RuntimeError when it does not converge within ``max_solves``.
+    columns of B.
+    Convergence (||OP x - mu x|| <= tol * mu for the k wanted Ritz pairs) is tested after
+    every block (every few blocks on small meshes, where the test costs more than a solve).
+    Raises RuntimeError when it does not converge within ``max_solves``.
     """
     n = W.shape[0]
     b = int(block)
     d = np.sqrt(mass)
     rng = np.random.default_rng(seed)
     if max_basis is None:
-        max_basis = 2 * k + 4 * b
+        max_basis = max(3 * k, k + 10 * b)
     mmax = int(min(max_basis, n - b))
+    # Ritz checks cost an eigh of the projected matrix: on small meshes, where solves
+    # are cheap, check only every few blocks
+    every = max(1, min(8, 40000 // max(n, 1)))
+    since = every
     if max_solves is None:
         max_solves = 12 * k + 50 * b
     Q = np.empty((n, mmax + b))
     H = np.zeros((mmax + b, mmax + b))
-    p = 0
-    if locked is not None and locked.shape[1]:
-        Lq, _ = np.linalg.qr(locked * d[:, None])
-        p = Lq.shape[1]
-        Q[:, :p] = Lq
-        H[:p, :p] = np.eye(p) / sigma  # exact eigenvalue 0: mu = 1 / sigma
-    X0 = rng.standard_normal((n, b))
-    for _ in range(2):
-        X0 -= Q[:, :p] @ (Q[:, :p].T @ X0)
-    Q[:, p:p + b], _ = _orthonormalise(X0, Q[:, :p], rng)
-    j = p            # start of the block to expand next
+    Q[:, :b], _ = _orthonormalise(rng.standard_normal((n, b)), Q[:, :0], rng)
+    j = 0            # start of the block to expand next
     restart_block = True  # the next block couples to every earlier vector
     nsolve = 0
     while True:
@@ -210,7 +206,9 @@ def block_lanczos(W, mass, k, sigma, solve, block=8, max_basis=None, tol=1e-8,
         Q[:, hi:hi + b] = Qn
         H[hi:hi + b, j:hi] = R
         j = hi
-        if hi >= k + b or hi + b > mmax:
+        since += 1
+        if (hi >= k + b and since >= every) or hi + b > mmax:
+            since = 0
             Hs = H[:hi, :hi]
             mu, Y = np.linalg.eigh(0.5 * (Hs + Hs.T))
             mu, Y = mu[::-1], Y[:, ::-1]
@@ -240,32 +238,67 @@ def eigenbasis(W, mass, k, shift=1e-2, tries=5, method="block"):
     ARPACK's eigsh (``method="arpack"``, also the last resort). On failure the shift
     grows tenfold, ``tries`` times. Small problems use dense LAPACK. Eigenvalues are
     clamped to >= 0, sorted; eigenvectors are M-orthonormal.
-    Exact null vectors (indicator functions of W's connected components) are locked in
-    up front, so many disconnected pieces do not stall the Krylov solver.
+
+    A disconnected W (pieces of a mesh, or of a point cloud's graph) is solved piece by
+    piece and the spectra merged: the spectrum of a union is the union of the spectra,
+    and identical pieces would otherwise give eigenvalues of a multiplicity no Krylov
+    solver resolves. Each piece gets a share of k by its area (Weyl's law), doubled
+    until its largest computed eigenvalue is above the merged k-th one.
     """
     n = W.shape[0]
     if k >= n:
         raise InputError(f"mesh has {n} vertices; need more than k={k} eigenfunctions (use a smaller --k)")
     W = sp.csr_matrix(W)
     ncomp, labels = _components_of(W)
+    if ncomp == 1:
+        return _finish(*_eigs_connected(W, mass, k, shift, tries, method), mass)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(ncomp + 1))
+    pieces = [order[bounds[c]:bounds[c + 1]] for c in range(ncomp)]
+    area = np.bincount(labels, mass, ncomp) / mass.sum()
+    # no piece can contribute more than k: the largest piece of a mesh with a few
+    # specks gets exactly k, not a Weyl share above it
+    want = [int(min(len(p), k, np.ceil(1.5 * k * a) + 8)) for p, a in zip(pieces, area)]
+    got = [None] * ncomp
+    while True:
+        for c, p in enumerate(pieces):
+            if got[c] is None or got[c][0].shape[0] < want[c]:
+                Wc = W[p][:, p]
+                if want[c] >= len(p) - 1 or len(p) <= 1000:
+                    want[c] = min(want[c], len(p))
+                    got[c] = _dense_eigs(Wc, mass[p], want[c])
+                else:
+                    got[c] = _eigs_connected(Wc, mass[p], want[c], shift, tries, method)
+        allev = np.concatenate([g[0] for g in got])
+        kth = np.sort(allev)[k - 1]
+        grow = [c for c in range(ncomp)
+                if want[c] < min(len(pieces[c]), k) and got[c][0].max() <= kth * (1 + 1e-9) + 1e-12]
+        if not grow:
+            break
+        for c in grow:
+            want[c] = min(len(pieces[c]), k, 2 * want[c])
+    piece = np.concatenate([np.full(len(g[0]), c) for c, g in enumerate(got)])
+    col = np.concatenate([np.arange(len(g[0])) for g in got])
+    sel = np.argsort(allev, kind="stable")[:k]
+    evals = allev[sel]
+    evecs = np.zeros((n, k))
+    for i, (c, j) in enumerate(zip(piece[sel], col[sel])):
+        evecs[pieces[c], i] = got[c][1][:, j]
+    return _finish(evals, evecs, mass)
+
+
+def _eigs_connected(W, mass, k, shift=1e-2, tries=5, method="block"):
+    """Eigenpairs (unsorted, unclamped) of one connected W: dense, block Lanczos or eigsh."""
+    n = W.shape[0]
     block = 8
-    last = None
-    if n <= 1000 or n < 2 * k + 6 * block:
+    max_basis = max(3 * k, k + 10 * block)
+    if n <= 1000 or n < max_basis + 2 * block:
         try:
-            evals, evecs = _dense_eigs(W, mass, k)
-            return _finish(evals, evecs, mass)
+            return _dense_eigs(W, mass, k)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise InputError(f"eigen-solver failed ({exc}); is the mesh degenerate?") from None
     M = sp.diags(mass)
-    locked = None
-    if ncomp > 1:
-        locked = np.zeros((n, min(ncomp, k)))
-        locked[np.arange(n), labels] = 1.0 if ncomp <= k else 0.0
-        if ncomp > k:  # more pieces than eigenpairs: every eigenvalue is 0
-            ind = np.zeros((n, k))
-            sel = labels < k
-            ind[np.flatnonzero(sel), labels[sel]] = 1.0
-            return _finish(np.zeros(k), ind, mass)
+    last = None
     for attempt in range(tries):
         use = "arpack" if (method == "arpack" or attempt == tries - 1) else "block"
         try:
@@ -273,14 +306,14 @@ def eigenbasis(W, mass, k, shift=1e-2, tries=5, method="block"):
                           options=dict(SymmetricMode=True))
             if use == "block":
                 evals, evecs, _ = block_lanczos(W, mass, k, shift, lu.solve, block=block,
-                                                locked=locked, seed=attempt)
+                                                max_basis=max_basis, seed=attempt)
             else:
                 op = sla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
                 evals, evecs = sla.eigsh(W, k=k, M=M, sigma=-shift, which="LM", OPinv=op,
                                          v0=np.random.default_rng(attempt).standard_normal(n),
                                          tol=1e-8)
             if np.all(np.isfinite(evals)) and np.all(np.isfinite(evecs)):
-                return _finish(evals, evecs, mass)
+                return evals, evecs
             last = "non-finite eigenpairs"
         except (RuntimeError, np.linalg.LinAlgError, sla.ArpackError, ValueError) as exc:
             last = exc
