@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import warnings as _warnings
 
 import numpy as np
 import scipy.sparse as sp
 
+from .errors import InputError
 from .mesh import Mesh
 from .spectral import N_WKS, SpectralShape, compute_spectral
 
@@ -47,20 +47,13 @@ def mesh_key(mesh: Mesh) -> str:
 
 
 def save_npz_atomic(path: str, arrays: dict) -> None:
-    """Write arrays to `path` through a temporary file in the same folder and rename."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    """Write arrays to `path` through a temporary file in the same folder and rename
+    (an unwritable location raises InputError, like every output)."""
+    from .io_maps import atomic_output
+
+    with atomic_output(path, ".npz") as tmp:
+        with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
-            fh.flush()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _pack(s: SpectralShape) -> dict:
@@ -150,8 +143,8 @@ class SpectralCache:
         s = compute_spectral(mesh, k)
         try:
             save_npz_atomic(path, _pack(s))
-        except OSError as exc:
-            _warnings.warn(f"cannot write cache entry in {self.cache_dir} ({exc.strerror}); continuing without")
+        except InputError as exc:  # an unwritable cache is not the user's input: warn, go on
+            _warnings.warn(f"cannot write cache entry in {self.cache_dir} ({exc}); continuing without")
         return s
 
 

@@ -185,8 +185,8 @@ class GeodesicDistances:
         try:
             save_npz_atomic(self._cache_path(), {"sources": self._src, "rows": self._rows,
                                                  "format_version": np.array(_GEO_FORMAT)})
-        except OSError as exc:
-            warnings.warn(f"cannot write geodesic cache in {self.cache_dir} ({exc.strerror}); continuing")
+        except InputError as exc:
+            warnings.warn(f"cannot write geodesic cache in {self.cache_dir} ({exc}); continuing")
 
     # -- public
 
