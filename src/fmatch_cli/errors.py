@@ -5,6 +5,8 @@ Exit codes: 0 ok, 1 internal error, 2 usage error (click), 3 bad input
 5 some items of a batch failed.
 """
 
+import contextlib
+
 EXIT_BAD_INPUT = 3
 EXIT_BAD_CHECKPOINT = 4
 EXIT_BATCH_FAILED = 5
@@ -26,3 +28,18 @@ class CheckpointError(FmatchError):
     """A file that is not an fmatch checkpoint, or one of another format version."""
 
     exit_code = EXIT_BAD_CHECKPOINT
+
+
+@contextlib.contextmanager
+def reading(path, kind: str = "file"):
+    """Turn the OSError of opening or reading ``path`` into a one-line InputError."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a {kind}") from None
+    except PermissionError:
+        raise InputError(f"{path}: cannot read file (permission denied)") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read file ({exc.strerror or type(exc).__name__})") from None

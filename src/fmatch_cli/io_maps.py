@@ -27,7 +27,7 @@ import tempfile
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, reading
 
 MAP_EXTENSIONS = (".txt", ".npy")
 GT_EXTENSIONS = (".vts", ".txt", ".npy")
@@ -157,15 +157,9 @@ def _fail(path, msg):
 
 
 def _read_text(path) -> str:
-    try:
+    with reading(path):
         with open(path, "rb") as fh:
             data = fh.read()
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, "is a directory, not a file")
-    except OSError as exc:
-        _fail(path, f"cannot read file ({exc.strerror})")
     if b"\x00" in data[:4096]:
         _fail(path, "binary data in a text file (a .npy file needs the .npy extension)")
     return data.decode("utf-8", errors="replace")
@@ -243,15 +237,9 @@ def _check_npy_size(path):
 
 
 def _load_npy(path):
-    try:
+    with reading(path):
         with open(path, "rb") as fh:
             magic = fh.read(6)
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, "is a directory, not a file")
-    except OSError as exc:
-        _fail(path, f"cannot read file ({exc.strerror})")
     if magic != b"\x93NUMPY":
         _fail(path, "not a valid .npy file (no NumPy header)")
     _check_npy_size(path)

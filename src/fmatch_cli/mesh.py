@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, reading
 
 MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
 
@@ -79,17 +79,9 @@ def _fail(path, msg):
 
 
 def _read_bytes(path) -> bytes:
-    try:
+    with reading(path, "mesh file"):
         with open(path, "rb") as fh:
             data = fh.read()
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, "is a directory, not a mesh file")
-    except PermissionError:
-        _fail(path, "cannot read file (permission denied)")
-    except OSError as exc:
-        _fail(path, f"cannot read file ({exc.strerror or type(exc).__name__})")
     if not data.strip():
         _fail(path, "file is empty")
     return data
