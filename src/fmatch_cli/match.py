@@ -160,10 +160,10 @@ def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step:
 
 
 def mesh_area(mesh) -> float:
-    v, f = mesh.vertices, mesh.faces
-    if len(f) == 0:
-        return float(len(v))
-    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    """Surface area of a mesh (for a point cloud, its vertex count as a stand-in)."""
+    from .evaluate import surface_area
+
+    return float(len(mesh.vertices)) if len(mesh.faces) == 0 else surface_area(mesh.vertices, mesh.faces)
 
 
 # ----------------------------------------------------------------------------- batch
