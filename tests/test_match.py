@@ -140,3 +140,19 @@ class TestShippedModel(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TestBatchInternalError(unittest.TestCase):
+    def test_an_unexpected_exception_fails_only_its_pair(self):
+        from fmatch_cli import match as M
+
+        class Boom:
+            def match(self, a, b, both=False):
+                raise RuntimeError("solver exploded")
+
+        M._worker["m"] = Boom()
+        with tempfile.TemporaryDirectory() as d:
+            idx, err, _ = M._run_pair((7, "a.off", "b.off", os.path.join(d, "o.txt"), None))
+            self.assertEqual(idx, 7)
+            self.assertIn("RuntimeError: solver exploded", err)
+            self.assertFalse(os.listdir(d))

@@ -232,6 +232,8 @@ def _run_pair(job):
         return idx, None, time.perf_counter() - t0
     except FmatchError as exc:
         return idx, str(exc), time.perf_counter() - t0
+    except Exception as exc:  # one broken pair must not end the batch; it is reported with the rest
+        return idx, f"internal error ({type(exc).__name__}: {str(exc)[:200]})", time.perf_counter() - t0
 
 
 def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
