@@ -19,7 +19,6 @@ import sys
 import tempfile
 import time
 import warnings
-from contextlib import redirect_stderr, redirect_stdout
 
 import numpy as np
 import pytest
@@ -38,6 +37,7 @@ from fmatch_cli.io_maps import read_baryc_gt, read_map, read_vertex_list  # noqa
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.train import Trainer, TrainConfig  # noqa: E402
 
+from conftest import run_cli  # noqa: E402
 from test_train import small_cfg, write_spheres  # noqa: E402
 
 N = 642  # vertices of the test spheres (icosphere, 3 subdivisions)
@@ -47,21 +47,7 @@ PROPS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthC
 # ----------------------------------------------------------------------------- helpers
 
 
-def fm(*args):
-    """Run the CLI in-process: (exit code, stdout, stderr). Any other exception propagates
-    (it would be a traceback for the user)."""
-    out, err = io.StringIO(), io.StringIO()
-    old = warnings.showwarning
-    code = 0
-    try:
-        with redirect_stdout(out), redirect_stderr(err):
-            try:
-                cli.main([str(a) for a in args])
-            except SystemExit as exc:
-                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    finally:
-        warnings.showwarning = old
-    return code, out.getvalue(), err.getvalue()
+fm = run_cli  # the in-process CLI runner of conftest.py: (exit code, stdout, stderr)
 
 
 def fm_proc(*args, **kw):
@@ -586,20 +572,26 @@ def _wait_for(cond, proc, timeout):
         time.sleep(0.05)
 
 
+def _interrupt_when(ready, proc, timeout=90):
+    """SIGINT `proc` once `ready()` holds; check it exits 130 with one clean line; its stderr."""
+    try:
+        _wait_for(ready, proc, timeout)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "fmatch: interrupted"
+    return err
+
+
 def test_sigint_during_training_leaves_a_valid_checkpoint(env, tmp_path):
     out = tmp_path / "model.pt"
     data = os.path.dirname(env["a"])
     p = fm_proc("train", "--data", data, "--steps", 100000, "--out", out, "--checkpoint-every", 1, "--k", 30,
                 "--sample", 100, "--cache-dir", env["cache"], "-q")
-    try:
-        _wait_for(lambda: os.path.exists(out), p, 90)
-        p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1] == "fmatch: interrupted"
+    err = _interrupt_when(lambda: os.path.exists(out), p)
     assert not leftovers(tmp_path)
     obj = read_checkpoint(str(out))
     st_ = obj["train_state"]
@@ -619,15 +611,7 @@ def test_sigint_during_batch_matching_leaves_only_complete_outputs(env, tmp_path
     maps = tmp_path / "maps"
     m = ("--model", env["model"], "--cache-dir", env["cache"], "-q")
     p = fm_proc("match", "--pairs", pairs, "--out-dir", maps, "--tta", 10, *m)
-    try:
-        _wait_for(lambda: os.path.isdir(maps) and any(f.endswith(".txt") for f in os.listdir(maps)), p, 90)
-        p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1] == "fmatch: interrupted"
+    err = _interrupt_when(lambda: os.path.isdir(maps) and any(f.endswith(".txt") for f in os.listdir(maps)), p)
     assert not leftovers(tmp_path)
     done = sorted(os.listdir(maps))
     assert 1 <= len(done) < 6, done
