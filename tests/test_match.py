@@ -133,9 +133,36 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 8.4, median 1.6; a random map scores ~50
-        self.assertLess(err.mean() * 100, 12.0)
-        self.assertLess(np.median(err) * 100, 3.0)
+        # measured with the shipped model: mean 1.96, median 1.29; a random map scores ~50
+        self.assertLess(err.mean() * 100, 4.0)
+        self.assertLess(np.median(err) * 100, 2.5)
+
+    def test_refinement_and_the_large_mesh_path(self):
+        """ZoomOut improves the plain feature map; the subset search for a large B (here forced
+        by max_targets < n) stays close to the full search."""
+        from fmatch_cli.checkpoint import load_model
+        from fmatch_cli.maps import feature_p2p
+        from fmatch_cli.match import network_p2p
+        from fmatch_cli.nn.diffusion_net import ShapeOps
+        from fmatch_cli.preprocess import load_shape
+
+        model, _ = load_model(None)
+        _, sa, _ = load_shape(REST)
+        _, sb, _ = load_shape(RUN)
+        oa, ob = ShapeOps.from_shape(sa), ShapeOps.from_shape(sb)
+        ident = np.arange(ob.n)
+        err = lambda p: geodesic_errors(sb.vertices, sb.faces, p.numpy(), ident, ident).mean() * 100
+        with torch.no_grad():
+            F_a, F_b = model.features(oa), model.features(ob)
+            plain, C_plain = network_p2p(F_a, F_b, oa, ob, sb.faces, refine=0)
+            refined, C = network_p2p(F_a, F_b, oa, ob, sb.faces)
+            subset, _ = network_p2p(F_a, F_b, oa, ob, sb.faces, max_targets=1500)
+        self.assertTrue(torch.equal(plain, feature_p2p(F_a, F_b)))
+        self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
+        self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
+        # measured: plain 3.61, refined 1.96, subset of 1500 of 3012 targets 2.63
+        self.assertLess(err(refined), err(plain))
+        self.assertLess(err(subset), err(refined) + 1.5)
 
 
 if __name__ == "__main__":

@@ -84,6 +84,31 @@ class TestTraining(unittest.TestCase):
         for name in sa:
             self.assertTrue(torch.equal(sa[name], sb[name]), name)
 
+    def test_init_starts_from_the_weights_with_a_fresh_schedule(self):
+        src = os.path.join(self.tmp.name, "init_src.pt")
+        Trainer(self.files, small_cfg(3), src, cache_dir=self.cache, log=lambda *x: None).run()
+        out = os.path.join(self.tmp.name, "init_out.pt")
+        tr = Trainer(self.files, small_cfg(3, seed=7), out, cache_dir=self.cache, init=src, log=lambda *x: None)
+        self.assertEqual(tr.step, 0)
+        self.assertEqual(tr.sched.get_last_lr()[0], tr.cfg.lr)
+        for name, w in read_checkpoint(src)["model"].items():
+            self.assertTrue(torch.equal(tr.model.state_dict()[name], w), name)
+        wide = TrainConfig(steps=3, k=30, sample=300, model=dict(SMALL, width=24), checkpoint_every=1e9)
+        with self.assertRaisesRegex(CheckpointError, "another architecture"):
+            Trainer(self.files, wide, out, cache_dir=self.cache, init=src, log=lambda *x: None)
+
+    def test_validation_keeps_the_best_checkpoint(self):
+        errors = iter([5.0, 3.0, 4.0])
+        out = os.path.join(self.tmp.name, "val.pt")
+        tr = Trainer(self.files, small_cfg(3), out, cache_dir=self.cache, log=lambda *x: None,
+                     validator=lambda model: next(errors), val_every=1)
+        tr.run()
+        self.assertEqual(tr.best_path, os.path.join(self.tmp.name, "val.best.pt"))
+        best = read_checkpoint(tr.best_path)
+        self.assertEqual(best["train_state"]["step"], 2)
+        self.assertEqual(best["config"]["train"]["validation"], [[1, 5.0], [2, 3.0]])
+        self.assertEqual(read_checkpoint(out)["train_state"]["step"], 3)
+
     def test_bad_checkpoints_give_a_clear_error(self):
         junk = os.path.join(self.tmp.name, "junk.pt")
         with open(junk, "wb") as fh:

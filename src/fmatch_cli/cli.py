@@ -128,6 +128,9 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
 @click.option("--steps", default=5000, show_default=True, type=click.IntRange(1), help="Training steps (pairs).")
 @click.option("--out", "out", default="fmatch_model.pt", show_default=True, type=click.Path(), help="Checkpoint file.")
 @click.option("--resume", is_flag=True, help="Continue exactly from --out.")
+@click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
+              help="Start from this checkpoint's weights (fresh optimiser and schedule; ignored by --resume "
+                   "once --out exists).")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--input", "input_type", type=click.Choice(["wks", "xyz"]), default="wks", show_default=True)
 @click.option("--k", "k", default=200, show_default=True, type=click.IntRange(8, 2000))
@@ -142,10 +145,10 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
               help="Dirichlet smoothness of the soft map (URSSM uses it for non-isometric data).")
 @click.option("--checkpoint-every", default=300.0, show_default=True, type=float, help="Seconds between checkpoints.")
 @click.option("--val-pairs", type=click.Path(dir_okay=False), default=None,
-              help="'A B' shape names with ground truth in DATA/corres/*.vts: report their error while training.")
+              help="'A B' shape names with ground truth in DATA/corres/*.vts: report their error while training and keep the best checkpoint as OUT.best.pt.")
 @click.option("--val-every", default=500, show_default=True, type=click.IntRange(1), help="Steps between validations.")
 @common_options
-def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
+def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
           w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
@@ -191,7 +194,8 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
             root = data if os.path.isdir(os.path.join(data, "corres")) else os.path.dirname(data.rstrip("/"))
             validator = Validator(validation_pairs(root, val_pairs), k, cache_dir, dev)
         trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=dev, resume=resume,
-                          on_step=on_step, log=con.print, validator=validator, val_every=val_every)
+                          on_step=on_step, log=con.print, validator=validator, val_every=val_every,
+                          init=init)
         bar.update(task, completed=trainer.step)
         stats = trainer.run()
     learned = trainer.model.learned()
@@ -208,8 +212,9 @@ def train(data, split, steps, out, resume, seed, input_type, k, lr, sample, w_bi
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
 @click.option("--tta-scope", type=click.Choice(["head", "all"]), default="head", show_default=True,
               help="Weights TTA adapts: the last block, output layer and solver (head), or all.")
-@click.option("--refine", default=0, show_default=True, type=click.IntRange(0),
-              help="ZoomOut refinement of the network's map from this many eigenfunctions (0: off).")
+@click.option("--refine", default=30, show_default=True, type=click.IntRange(0),
+              help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
+                   "(0: the plain feature nearest neighbours).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,

@@ -39,21 +39,6 @@ def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) 
     return out
 
 
-def soft_spectral_map(F_a, F_b, evecs_b, tau=0.07, chunk: int | None = None, targets=None) -> torch.Tensor:
-    """Pi_ab Phi_b (n_a, k): the soft map's image of B's basis, one chunk of A rows at a time.
-
-    targets: optional subset of B's vertices (indices) to which the soft map is restricted.
-    """
-    F_a = torch.nn.functional.normalize(F_a, dim=-1)
-    Fb = torch.nn.functional.normalize(F_b if targets is None else F_b[targets], dim=-1)
-    Eb = evecs_b if targets is None else evecs_b[targets]
-    out = torch.empty(F_a.shape[0], Eb.shape[1], dtype=Eb.dtype, device=Eb.device)
-    chunk = chunk or _chunk(Fb.shape[0])
-    for s in range(0, F_a.shape[0], chunk):
-        out[s:s + chunk] = torch.softmax(F_a[s:s + chunk] @ Fb.T / tau, dim=1) @ Eb
-    return out
-
-
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
                 max_targets: int = 20000) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
@@ -121,14 +106,16 @@ def laplacian_fmap(desc_a, desc_b, evals_a, evals_b, evecs_trans_a, evecs_trans_
     return _RowSolve.apply(S, mask, A_b @ A_a.T, torch.tensor(mu * float(S.diagonal().mean()), dtype=S.dtype))
 
 
-def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5):
-    """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba)."""
+def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5,
+            faces_b=None, max_targets: int = 20000):
+    """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
+    faces_b, max_targets: as fmap_to_p2p, for a large B."""
     k = C_ba.shape[0]
-    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b)
+    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets)
     while k < k_final:
         k = min(k + step, k_final)
         C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k], evecs_b[:, :k])
-        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b)
+        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets)
     return p2p, C_ba
 
 

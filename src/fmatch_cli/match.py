@@ -16,11 +16,12 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import fmap_to_p2p, laplacian_fmap, p2p_to_fmap, soft_spectral_map, to_original, zoomout
+from .maps import feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
 DEFAULT_TTA = 15
+DEFAULT_REFINE = 30  # ZoomOut after the feature map, from this many eigenfunctions
 
 
 @dataclass
@@ -71,15 +72,22 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
     return tuned.eval()
 
 
-def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000):
-    """p2p_ab (cleaned vertices) and C_ba from the soft map: C_ba = Phi_a^+ Pi_ab Phi_b, then
-    nearest neighbours in the spectral embedding (chunked; no n x n matrix). On a B larger
-    than max_targets the soft map is restricted to a random subset of B's vertices."""
+def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000,
+                refine: int = DEFAULT_REFINE):
+    """p2p_ab (cleaned vertices) and C_ba (k, k) from network features: each vertex of A goes
+    to the vertex of B with the most similar feature (cosine), then ZoomOut refines the map from
+    its first `refine` eigenfunctions to all k (0: no refinement). Chunked, no n x n matrix;
+    on a B larger than max_targets the feature search runs over a random subset of B, and the
+    refinement's searches descend over B's edges to full resolution."""
     targets = None
-    if ops_b.n > max_targets:
+    if faces_b is not None and ops_b.n > max_targets:
         targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
-    C_ba = ops_a.evecs_trans @ soft_spectral_map(F_a, F_b, ops_b.evecs, targets=targets)
-    return fmap_to_p2p(C_ba, ops_a.evecs, ops_b.evecs, faces_b, max_targets), C_ba
+        p2p_ab = targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
+    else:
+        p2p_ab = feature_p2p(F_a, F_b)
+    if refine:
+        return refine_zoomout(p2p_ab, ops_a, ops_b, refine, faces_b=faces_b, max_targets=max_targets)
+    return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs)
 
 
 class Matcher:
@@ -87,7 +95,7 @@ class Matcher:
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "head",
-                 refine: int = 0):
+                 refine: int = DEFAULT_REFINE):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine = tta_scope, refine
         if method == "network":
@@ -123,12 +131,8 @@ class Matcher:
             t["tta"] = time.perf_counter()
             with torch.no_grad():
                 F_a, F_b = model.features(ops_a), model.features(ops_b)
-                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces)
-                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces)[0] if both else None
-                if self.refine:
-                    p2p_ab, C_ba = refine_zoomout(p2p_ab, ops_a, ops_b, self.refine)
-                    if both:
-                        p2p_ba = refine_zoomout(p2p_ba, ops_b, ops_a, self.refine)[0]
+                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, refine=self.refine)
+                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, refine=self.refine)[0] if both else None
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, refine=self.refine, **model.learned())
             t["features"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
@@ -151,12 +155,14 @@ class Matcher:
         return C_ba, p2p_ab, p2p_ba
 
 
-def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 30):
+def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 30, faces_b=None,
+                   max_targets: int = 20000):
     """ZoomOut refinement of a point map: C_ba on the first k_start eigenfunctions of the map,
     grown to the full basis in steps of `step`. Returns (p2p_ab, C_ba)."""
     k_start = min(k_start, ops_a.evecs.shape[1])
     C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k_start], ops_b.evecs[:, :k_start])
-    return zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, ops_a.evecs.shape[1], step=step)
+    return zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, ops_a.evecs.shape[1], step=step,
+                   faces_b=faces_b, max_targets=max_targets)
 
 
 def mesh_area(mesh) -> float:

@@ -135,7 +135,8 @@ class Trainer:
     """Holds model, optimiser, schedule and RNGs; `run()` trains to cfg.steps."""
 
     def __init__(self, files, cfg: TrainConfig, out: str, cache_dir=None, device="cpu",
-                 resume: bool = False, on_step=None, log=print, validator=None, val_every: int = 500):
+                 resume: bool = False, on_step=None, log=print, validator=None, val_every: int = 500,
+                 init: str | None = None):
         self.cfg, self.out, self.device, self.on_step, self.log = cfg, out, torch.device(device), on_step, log
         self.validator, self.val_every, self.val_history = validator, val_every, []
         self.names = [os.path.splitext(os.path.basename(f))[0] for f in files]
@@ -153,6 +154,21 @@ class Trainer:
         self.elapsed = 0.0
         if resume and os.path.exists(out):
             self._resume()
+        elif init:
+            self._init_from(init)
+
+    def _init_from(self, path: str):
+        """Start from the weights (and learned lambda, gamma) of a checkpoint; the optimiser,
+        schedule and step count start afresh (fine-tuning)."""
+        from .checkpoint import load_model
+
+        model, _ = load_model(path, self.device)
+        if model.config != self.model.config:
+            raise CheckpointError(f"{path}: --init checkpoint has another architecture "
+                                  f"({model.config['input_type']} input, width {model.config['width']}) "
+                                  "than this training run")
+        self.model.load_state_dict(model.state_dict())
+        self.log(f"initialised from the weights of {path}")
 
     def _resume(self):
         obj = read_checkpoint(self.out)
@@ -175,7 +191,13 @@ class Trainer:
                                   "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
 
-    def save(self):
+    @property
+    def best_path(self) -> str:
+        """Where the checkpoint with the lowest validation error so far is kept."""
+        root, ext = os.path.splitext(self.out)
+        return f"{root}.best{ext or '.pt'}"
+
+    def save(self, path: str | None = None):
         state = dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
                      numpy_rng=json.dumps(self.rng.bit_generator.state), torch_gen=self.gen.get_state(),
                      torch_rng=torch.get_rng_state(), step=self.step, elapsed=self.elapsed)
@@ -183,7 +205,7 @@ class Trainer:
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed,
                                 wall_seconds=round(self.elapsed, 1), validation=self.val_history))
-        save_checkpoint(self.out, self.model, self.cfg.k, extra=extra, train_state=state)
+        save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
     def train_step(self) -> dict:
         i, j = self.rng.choice(len(self.ops), size=2, replace=False)
@@ -220,7 +242,10 @@ class Trainer:
                 self.elapsed += time.perf_counter() - t0
                 if self.validator is not None and (self.step % self.val_every == 0 or self.step == self.cfg.steps):
                     stats["val_error"] = self.validator(self.model)
+                    best = min((e for _, e in self.val_history), default=float("inf"))
                     self.val_history.append((self.step, stats["val_error"]))
+                    if stats["val_error"] < best:
+                        self.save(self.best_path)
                 if self.on_step:
                     self.on_step(self.step, stats)
                 if time.perf_counter() - last_save > self.cfg.checkpoint_every:
