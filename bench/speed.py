@@ -1,11 +1,13 @@
 """Speed benchmark: preprocessing, match without / with TTA, and a training step, by mesh size.
 
-    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15]
+    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15] [--train-steps 3]
 
 Meshes: ~5k is FAUST_r tr_reg_080 -> 085 (or the 3k CC0 examples without the data); ~50k and
 ~200k are the CC0 MakeHuman body (13k vertices) Loop-subdivided once and twice, rest -> run pose. Each measurement runs the real
 `fmatch` command in a fresh process; the table gives median wall seconds over --repeats runs and
-the peak resident memory of that process. Results: bench/results/speed.json and the "Speed"
+the peak resident memory of that process. The training step (the shipped model's architecture,
+sampled losses, backward, Adam, on the pair) runs in a fresh process too: the median of
+--train-steps steps after one warm-up step. Results: bench/results/speed.json and the "Speed"
 section of BENCHMARKS.md.
 """
 from __future__ import annotations
@@ -66,11 +68,41 @@ def timed(cmd, env):
     return dt, max(peak, before) / 1024.0
 
 
+def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
+    """Child process: prints the median seconds of `steps` training steps on the pair (a, b)
+    and its own peak memory, as JSON."""
+    import torch
+
+    from fmatch_cli.nn.diffusion_net import ShapeOps
+    from fmatch_cli.nn.model import FMatchModel
+    from fmatch_cli.preprocess import load_shape
+    from fmatch_cli.train import pair_step_loss
+
+    torch.set_num_threads(1)
+    ops = [ShapeOps.from_shape(load_shape(p)[1]) for p in (a, b)]
+    model = FMatchModel()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    times = []
+    for _ in range(steps + 1):
+        t = time.perf_counter()
+        loss, _ = pair_step_loss(model, ops[0], ops[1], sample, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps(dict(seconds=statistics.median(times[1:]), peak_mb=peak)))
+
+
 def main():
+    if len(sys.argv) > 1 and sys.argv[1] == "--train-step-child":
+        return train_step_seconds(sys.argv[2], sys.argv[3], int(sys.argv[4]))
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5k,50k,200k")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tta", type=int, default=15)
+    ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the section from speed.json")
     args = ap.parse_args()
     fm = [sys.executable, "-m", "fmatch_cli.cli"]
@@ -96,11 +128,21 @@ def main():
             for _ in range(args.repeats if size == "5k" else 1):  # TTA runs are long: once above 5k
                 tta.append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "c.txt"), "--tta", str(args.tta), "-q"],
                                  env))
+            step_s = None
+            if args.train_steps:  # warm cache: the step alone, after one warm-up step
+                r = subprocess.run([sys.executable, __file__, "--train-step-child", a, b, str(args.train_steps)],
+                                   env=env, capture_output=True, text=True)
+                if r.returncode != 0:
+                    raise RuntimeError(f"training step at {size} failed: {r.stderr.strip()[-300:]}")
+                step_s = json.loads(r.stdout.strip().splitlines()[-1])
             med = lambda xs: statistics.median(x[0] for x in xs)
             row["match, cold cache (preprocess both + match, no TTA)"] = med(cold)
             row["match, warm cache, no TTA"] = med(warm)
             row[f"match, warm cache, TTA {args.tta}"] = med(tta)
             row["peak MB (TTA run)"] = max(x[1] for x in tta)
+            if step_s is not None:
+                row["training step (s)"] = step_s["seconds"]
+                row["training step peak MB"] = step_s["peak_mb"]
             from fmatch_cli.mesh import load_mesh
 
             row["vertices"] = load_mesh(a).n_vertices
@@ -118,11 +160,12 @@ def write_markdown(results):
              "    " + results.get("_command", "python bench/speed.py"), "",
              f"Machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1.", ""]
     rows = {k: v for k, v in results.items() if not k.startswith("_")}
-    keys = [k for k in next(iter(rows.values())) if k != "vertices"]
+    keys = list(dict.fromkeys(k for row in rows.values() for k in row if k != "vertices"))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
     lines.append("|---|---|" + "---|" * len(keys))
     for size, row in rows.items():
-        lines.append(f"| {size} | {row['vertices']} | " + " | ".join(f"{row[k]:.2f}" for k in keys) + " |")
+        cells = [f"{row[k]:.2f}" if k in row else "not run" for k in keys]
+        lines.append(f"| {size} | {row['vertices']} | " + " | ".join(cells) + " |")
     sys.path.insert(0, HERE)
     from accuracy import replace_section
 

@@ -67,21 +67,6 @@ class TestLosses(unittest.TestCase):
                        for _ in range(5)])
         self.assertLess(abs(est / float(dense) - 1), 0.15)
 
-    def test_sampled_contrast_sees_neighbours(self):
-        # locally discriminative features: a sampled softmax over only the sampled columns
-        # would miss the competing neighbours and read ~40% low here
-        o = sphere_ops(k=30, subdiv=4)
-        F = torch.nn.functional.normalize(o.evecs[:, 1:30], dim=1)
-        C_dense = o.evecs_trans @ soft_map(F, F) @ o.evecs
-        dense = float(contrastive(C_dense, C_dense))
-        g = torch.Generator().manual_seed(0)
-        est = []
-        for _ in range(5):
-            smp = sample_shape(o, 300, g)
-            _, terms = pair_loss(F, F, torch.eye(30), torch.eye(30), smp, smp)
-            est.append(float(terms["contrast"]))
-        self.assertLess(abs(np.mean(est) / dense - 1), 0.15)
-
     def test_partial_diag(self):
         d = partial_diag(100, 0.3)
         self.assertEqual(int(d.sum()), 30)

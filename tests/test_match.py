@@ -133,7 +133,7 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 1.96, median 1.29; a random map scores ~50
+        # measured with the shipped model: mean 1.77, median 1.24; a random map scores ~50
         self.assertLess(err.mean() * 100, 4.0)
         self.assertLess(np.median(err) * 100, 2.5)
 
@@ -160,7 +160,7 @@ class TestShippedModel(unittest.TestCase):
         self.assertTrue(torch.equal(plain, feature_p2p(F_a, F_b)))
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
-        # measured: plain 3.61, refined 1.96, subset of 1500 of 3012 targets 2.63
+        # measured: plain 3.61, refined 1.77, subset of 1500 of 3012 targets 2.27
         self.assertLess(err(refined), err(plain))
         self.assertLess(err(subset), err(refined) + 1.5)
 

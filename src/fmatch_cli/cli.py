@@ -212,7 +212,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
 @click.option("--tta-scope", type=click.Choice(["head", "all"]), default="head", show_default=True,
               help="Weights TTA adapts: the last block, output layer and solver (head), or all.")
-@click.option("--refine", default=30, show_default=True, type=click.IntRange(0),
+@click.option("--refine", default=40, show_default=True, type=click.IntRange(0),
               help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
                    "(0: the plain feature nearest neighbours).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")

@@ -4,13 +4,15 @@ Map directions: C_xy (k, k) takes coefficients on X to Y; Pi_yx (n_y, n_x) is a 
 point map whose row i is a distribution over vertices of X for vertex i of Y, and its
 functional map is C^Pi_xy = Phi_y^+ Pi_yx Phi_x.
 
-Sampled estimate (training and TTA): only s random rows of each soft map are formed; each
-row is still a softmax over all vertices of the other shape, so Pi Phi is exact on those
-rows. Phi^+ on the row sample S is the mass-weighted least-squares pseudo-inverse
-P_S = (Phi_S^T M_S Phi_S)^-1 Phi_S^T M_S (k, s), so that P_S Phi_S = I exactly: an ideal
-(one-hot) soft map still gives C^Pi = I and C^Pi = C for the true map. (Sampling the
-columns too, i.e. a softmax over a sample of the other shape, makes neighbouring vertices
-absent from the competition: the contrastive term then reads ~4x too low.)
+Sampled estimate (training and TTA): the soft maps are formed on s random vertices of
+each shape. Phi^+ on a sample S is the mass-weighted least-squares pseudo-inverse
+P_S = (Phi_S^T M_S Phi_S)^-1 Phi_S^T M_S (k, s), so that P_S Phi_S = I exactly: an
+ideal (one-hot) soft map still gives C^Pi = I and C^Pi = C for the true map.
+Measured trade-off: with the columns sampled too, the contrastive term reads low (~40% on
+locally discriminative features, as neighbours drop out of the softmax). Sampling rows
+only, with softmaxes over all columns, is closer to the dense value but cost 1.4x per step
+and, fine-tuning the shipped model, made its validation error worse (8.9 -> 11.9 in 600
+steps) where this estimate kept improving it; so this one stays.
 """
 from __future__ import annotations
 
@@ -76,13 +78,11 @@ def partial_diag(k: int, area_ratio: float) -> torch.Tensor:
 
 @dataclass
 class Sample:
-    """A vertex sample of one shape: idx (s,), evecs (s, k) = Phi[idx], pinv (k, s) = P_S,
-    basis (n, k) = Phi on all vertices (the columns of soft maps into this shape)."""
+    """A vertex sample of one shape: idx (s,), evecs (s, k) = Phi[idx], pinv (k, s) = P_S."""
 
     idx: torch.Tensor
     evecs: torch.Tensor
     pinv: torch.Tensor
-    basis: torch.Tensor
 
 
 def sample_shape(ops, s: int, generator=None) -> Sample:
@@ -90,7 +90,7 @@ def sample_shape(ops, s: int, generator=None) -> Sample:
     n = ops.n
     if s >= n:
         idx = torch.arange(n, device=ops.mass.device)
-        return Sample(idx, ops.evecs, ops.evecs_trans, ops.evecs)
+        return Sample(idx, ops.evecs, ops.evecs_trans)
     idx = torch.randperm(n, generator=generator)[:s].to(ops.mass.device)
     ev = ops.evecs[idx]
     w = ops.mass[idx] * (ops.mass.sum() / ops.mass[idx].sum())
@@ -98,13 +98,12 @@ def sample_shape(ops, s: int, generator=None) -> Sample:
     k = G.shape[0]
     G = G + 1e-6 * torch.eye(k, dtype=G.dtype, device=G.device) * G.diagonal().mean()
     pinv = torch.linalg.solve(G, (w[:, None] * ev).T)
-    return Sample(idx, ev, pinv, ops.evecs)
+    return Sample(idx, ev, pinv)
 
 
 def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, tau=TAU,
               partial_y: torch.Tensor | None = None, ops_x=None, ops_y=None):
-    """Total loss and its terms for one pair (features (n, c) on all vertices). Soft maps
-    have the sampled rows of one shape and all vertices of the other as columns.
+    """Total loss and its terms for one pair (features (n, c) on all vertices).
 
     partial_y: diagonal target (k,) when Y is a partial shape (orthogonality of C_xy
     only on the part of X's spectrum Y covers); bijectivity then only on that block.
@@ -113,10 +112,12 @@ def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, 
     """
     w = dict(DEFAULT_WEIGHTS, **(weights or {}))
     fx, fy = F_x[smp_x.idx], F_y[smp_y.idx]
-    Cpi_xy = smp_y.pinv @ (soft_map(fy, F_x, tau) @ smp_x.basis)   # rows: sample of Y
-    Cpi_yx = smp_x.pinv @ (soft_map(fx, F_y, tau) @ smp_y.basis)
-    Cpi_xx = smp_x.pinv @ (soft_map(fx, F_x, tau) @ smp_x.basis)
-    Cpi_yy = smp_y.pinv @ (soft_map(fy, F_y, tau) @ smp_y.basis)
+    Pi_yx = soft_map(fy, fx, tau)
+    Pi_xy = soft_map(fx, fy, tau)
+    Cpi_xy = smp_y.pinv @ (Pi_yx @ smp_x.evecs)
+    Cpi_yx = smp_x.pinv @ (Pi_xy @ smp_y.evecs)
+    Cpi_xx = smp_x.pinv @ (soft_map(fx, fx, tau) @ smp_x.evecs)
+    Cpi_yy = smp_y.pinv @ (soft_map(fy, fy, tau) @ smp_y.evecs)
     terms = {}
     if partial_y is None:
         terms["bij"] = bijectivity(C_xy, C_yx)

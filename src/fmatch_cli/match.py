@@ -21,7 +21,7 @@ from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
 DEFAULT_TTA = 15
-DEFAULT_REFINE = 30  # ZoomOut after the feature map, from this many eigenfunctions
+DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions (step 80)
 
 
 @dataclass
@@ -155,7 +155,7 @@ class Matcher:
         return C_ba, p2p_ab, p2p_ba
 
 
-def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 30, faces_b=None,
+def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 80, faces_b=None,
                    max_targets: int = 20000):
     """ZoomOut refinement of a point map: C_ba on the first k_start eigenfunctions of the map,
     grown to the full basis in steps of `step`. Returns (p2p_ab, C_ba)."""
