@@ -104,7 +104,9 @@ def write_markdown(results, commands):
     lines = ["## Accuracy", "",
              "Mean geodesic error x100 (unit area, Dijkstra on the edge graph), PCK AUC (thresholds 0-0.1),",
              "median wall seconds per pair (preprocessing cached). Measured by:", ""]
-    lines += [f"    {c}" for c in dict.fromkeys(commands.values())]
+    measured = [r.get("command") or commands.get(ds) for ds, rows in results.items() if not ds.startswith("_")
+                for r in rows.values() if "quoted" not in r]
+    lines += [f"    {c}" for c in dict.fromkeys(c for c in measured if c)]
     lines += ["",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads 1.", "",
              "| dataset | method | pairs | error x100 | AUC | s / pair |", "|---|---|---|---|---|---|"]
@@ -168,6 +170,9 @@ def main():
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
     commands = results.setdefault("_commands", {})
     for ds in ([] if args.markdown_only else names):
+        for r in results.get(ds, {}).values():  # rows kept from an earlier run keep its command
+            if "quoted" not in r and "command" not in r and ds in commands:
+                r["command"] = commands[ds]
         commands[ds] = cmd
         pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
         model = "smal" if ds == "smal" and os.path.exists(
@@ -175,14 +180,16 @@ def main():
         rows = results.get(ds, {})
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
-            rows[f"fmatch ({model} model), no TTA"] = run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA")
+            rows[f"fmatch ({model} model), no TTA"] = dict(run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA"),
+                                                          command=cmd)
         if "tta" in methods and args.tta > 0 and args.tta_pairs > 0:
             sub = subset(pairs, args.tta_pairs)
-            rows[f"fmatch ({model} model), TTA {args.tta}"] = run(Matcher(model, tta=args.tta, cache_dir=cache),
-                                                                  sub, "TTA")
+            rows[f"fmatch ({model} model), TTA {args.tta}"] = dict(
+                run(Matcher(model, tta=args.tta, cache_dir=cache), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
-            rows["zoomout baseline (WKS + ZoomOut)"] = run(Matcher(method="zoomout", cache_dir=cache),
-                                                           subset(pairs, args.zoomout_pairs), "zoomout")
+            rows["zoomout baseline (WKS + ZoomOut)"] = dict(
+                run(Matcher(method="zoomout", cache_dir=cache), subset(pairs, args.zoomout_pairs), "zoomout"),
+                command=cmd)
         if ds in PAPER:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
         if ds in PAPER_ZOOMOUT:
