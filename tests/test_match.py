@@ -75,6 +75,35 @@ class TestMatchMechanics(unittest.TestCase):
         for k, v in m.model.state_dict().items():  # the next pair starts from the trained weights
             self.assertTrue(torch.equal(before[k], v), k)
 
+    def test_tta_last_scope_equals_the_full_computation(self):
+        """The projected fast path of scope 'last' takes the same Adam steps as adapting the
+        output layer and solver on full features."""
+        import copy
+
+        from fmatch_cli.checkpoint import load_model
+        from fmatch_cli.losses import pair_loss, sample_shape
+        from fmatch_cli.match import _adam_step, test_time_adapt
+        from fmatch_cli.nn.diffusion_net import ShapeOps
+        from fmatch_cli.preprocess import load_shape
+
+        model, cfg = load_model(self.model)
+        ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), self.cache)[1]) for f in self.files[:2]]
+        fast = test_time_adapt(model, ops[0], ops[1], 4, sample=200, scope="last")
+        ref = copy.deepcopy(model).train()
+        net = ref.net
+        with torch.no_grad():
+            hid = [net.trunk(o, len(net.blocks)) for o in ops]
+        params = list(net.last.parameters()) + list(ref.solver.parameters())
+        opt, gen = torch.optim.Adam(params, lr=1e-3), torch.Generator().manual_seed(0)
+        for _ in range(4):
+            F_a, F_b = net.last(hid[0]), net.last(hid[1])
+            C_ab, C_ba = ref.fmaps(F_a, F_b, ops[0], ops[1])
+            loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops[1], 200, gen), sample_shape(ops[0], 200, gen))
+            _adam_step(opt, loss, params)
+        for (name, a), b in zip(fast.state_dict().items(), ref.state_dict().values()):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-6, err_msg=name)
+        self.assertFalse(torch.equal(fast.net.last.weight, model.net.last.weight))  # it did adapt
+
     def test_batch_resumes_and_reports_a_broken_pair(self):
         d = tempfile.mkdtemp(dir=self.tmp.name)
         broken = os.path.join(d, "broken.off")

@@ -209,9 +209,10 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--model", default=None, help="Shipped model name (faust, smal) or a checkpoint file [default: faust].")
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
-@click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 15].")
-@click.option("--tta-scope", type=click.Choice(["head", "all"]), default="head", show_default=True,
-              help="Weights TTA adapts: the last block, output layer and solver (head), or all.")
+@click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 30].")
+@click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), default="last", show_default=True,
+              help="Weights TTA adapts: the last block, output layer and solver (head), the output layer "
+                   "and solver (last), or all.")
 @click.option("--refine", default=40, show_default=True, type=click.IntRange(0),
               help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
                    "(0: the plain feature nearest neighbours).")

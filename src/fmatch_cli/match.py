@@ -15,12 +15,12 @@ import torch
 
 from .checkpoint import load_model
 from .errors import FmatchError
-from .losses import pair_loss, partial_diag, sample_shape
+from .losses import Sample, pair_loss, partial_diag, sample_shape
 from .maps import feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
-DEFAULT_TTA = 15
+DEFAULT_TTA = 30  # with scope "last": see models/README.md
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions (step 80)
 
 
@@ -34,18 +34,21 @@ class MatchResult:
 
 
 def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: float = 1e-3, seed: int = 0,
-                    partial_a=None, scope: str = "head"):
+                    partial_a=None, scope: str = "last"):
     """A copy of the model adapted to one pair by `steps` Adam steps of the unsupervised loss
     (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape.
 
     scope "all" adapts every weight; "head" adapts the last DiffusionNet block, the output
     layer and the solver's lambda and gamma, on hidden features of the first blocks computed
-    once, which makes a step about four times cheaper.
+    once, which makes a step about four times cheaper; "last" adapts only the output layer
+    and the solver, on the hidden features of all blocks computed once.
     """
     if steps <= 0:
         return model
     tuned = copy.deepcopy(model).train()
     net = tuned.net
+    if scope == "last":
+        return _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
     if scope == "head":
         start = len(net.blocks) - 1
         with torch.no_grad():
@@ -56,7 +59,7 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         params = list(tuned.parameters())
         feats = lambda: (tuned.features(ops_a), tuned.features(ops_b))
     else:
-        raise FmatchError(f"unknown TTA scope '{scope}' (head, all)")
+        raise FmatchError(f"unknown TTA scope '{scope}' (head, last, all)")
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(steps):
@@ -65,10 +68,37 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         # X = B (full), Y = A (possibly partial)
         loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops_b, sample, gen),
                             sample_shape(ops_a, sample, gen), partial_y=partial_a)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
+        _adam_step(opt, loss, params)
+    return tuned.eval()
+
+
+def _adam_step(opt, loss, params):
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+
+
+def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
+    """TTA of the output layer and the solver only. The output layer is linear, F = H W^T + b,
+    so Phi^+ F = (Phi^+ H) W^T + (Phi^+ 1) b^T comes from (k, width) projections made once, and
+    the loss needs F only on the sampled vertices: a step's cost does not depend on n."""
+    net = tuned.net
+    with torch.no_grad():
+        hid = [net.trunk(o, len(net.blocks)) for o in (ops_a, ops_b)]          # (n, width) each
+        proj = [(o.evecs_trans @ h, o.evecs_trans.sum(1)) for o, h in zip((ops_a, ops_b), hid)]
+    params = list(net.last.parameters()) + list(tuned.solver.parameters())
+    opt = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
+    for _ in range(steps):
+        A_a, A_b = (P @ W.T + one[:, None] * bias[None, :] for P, one in proj)  # (k, c)
+        C_ab, C_ba = tuned.fmaps_from_coefs(A_a, A_b, ops_a, ops_b)
+        smp_b, smp_a = sample_shape(ops_b, sample, gen), sample_shape(ops_a, sample, gen)
+        F_b, F_a = net.last(hid[1][smp_b.idx]), net.last(hid[0][smp_a.idx])   # (s, c): sampled rows only
+        local = lambda smp: Sample(torch.arange(smp.idx.numel(), device=smp.idx.device), smp.evecs, smp.pinv)
+        loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, local(smp_b), local(smp_a), partial_y=partial_a)
+        _adam_step(opt, loss, params)
     return tuned.eval()
 
 
@@ -94,7 +124,7 @@ class Matcher:
     """Loads a model once and matches many pairs (shared spectral cache)."""
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
-                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "head",
+                 device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
                  refine: int = DEFAULT_REFINE):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine = tta_scope, refine

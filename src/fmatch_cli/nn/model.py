@@ -25,8 +25,10 @@ class FMatchModel(nn.Module):
         return self.net(ops, augment=augment)
 
     def fmaps(self, F_x, F_y, ops_x: ShapeOps, ops_y: ShapeOps):
-        A_x = ops_x.evecs_trans @ F_x                                   # (k, c)
-        A_y = ops_y.evecs_trans @ F_y
+        return self.fmaps_from_coefs(ops_x.evecs_trans @ F_x, ops_y.evecs_trans @ F_y, ops_x, ops_y)
+
+    def fmaps_from_coefs(self, A_x, A_y, ops_x: ShapeOps, ops_y: ShapeOps):
+        """(C_xy, C_yx) from the features' spectral coefficients A = Phi^+ F, each (k, c)."""
         C_xy = self.solver(A_x, A_y, ops_x.evals, ops_y.evals)
         C_yx = self.solver(A_y, A_x, ops_y.evals, ops_x.evals)
         return C_xy, C_yx
