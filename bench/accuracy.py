@@ -113,7 +113,7 @@ def write_markdown(results, commands):
     for ds, rows in results.items():
         if ds.startswith("_"):
             continue
-        for method, r in rows.items():
+        for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first
             if "quoted" in r:
                 lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - |")
             else:
