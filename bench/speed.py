@@ -56,16 +56,18 @@ def make_meshes(size: str, folder: str):
 
 
 def timed(cmd, env):
-    """(wall seconds, peak RSS MB) of one command in a fresh process."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t = time.perf_counter()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    dt = time.perf_counter() - t
-    if r.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed: {r.stderr.strip()[-300:]}")
-    # ru_maxrss of children is the max over all children so far: run the cheap ones first
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return dt, max(peak, before) / 1024.0
+    """(wall seconds, peak RSS MB) of one command in a fresh process; the peak is that child's
+    own (os.wait4), not the maximum over all children so far."""
+    with tempfile.TemporaryFile("w+") as err:
+        t = time.perf_counter()
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        _, status, usage = os.wait4(p.pid, 0)
+        dt = time.perf_counter() - t
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"{' '.join(cmd)} failed: {err.read().strip()[-300:]}")
+    return dt, usage.ru_maxrss / 1024.0
 
 
 def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
