@@ -108,6 +108,13 @@ class TestTraining(unittest.TestCase):
         self.assertEqual(best["train_state"]["step"], 2)
         self.assertEqual(best["config"]["train"]["validation"], [[1, 5.0], [2, 3.0]])
         self.assertEqual(read_checkpoint(out)["train_state"]["step"], 3)
+        # a resumed run remembers the earlier validations: a worse one does not replace the best
+        more = iter([3.5])
+        cfg = small_cfg(4)
+        Trainer(self.files, cfg, out, cache_dir=self.cache, resume=True, log=lambda *x: None,
+                validator=lambda model: next(more), val_every=1).run()
+        self.assertEqual(read_checkpoint(tr.best_path)["train_state"]["step"], 2)
+        self.assertEqual(read_checkpoint(out)["config"]["train"]["validation"][-1], [4, 3.5])
 
     def test_bad_checkpoints_give_a_clear_error(self):
         junk = os.path.join(self.tmp.name, "junk.pt")

@@ -184,6 +184,8 @@ class Trainer:
             torch.set_rng_state(st["torch_rng"])
             self.step = int(st["step"])
             self.elapsed = float(st["elapsed"])
+            # earlier validations: a resumed run keeps OUT.best.pt unless it really improves
+            self.val_history = [(int(a), float(e)) for a, e in obj["config"].get("train", {}).get("validation", [])]
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             msg = " ".join(str(exc).split()) or type(exc).__name__  # all lines: torch's first one says little
             msg = f"missing {exc}" if isinstance(exc, KeyError) else msg[:160]
