@@ -100,19 +100,16 @@ def subset(pairs, m):
     return [pairs[i] for i in idx]
 
 
-def write_markdown(results, commands):
+def write_markdown(results):
     lines = ["## Accuracy", "",
              "Mean geodesic error x100 (unit area, Dijkstra on the edge graph), PCK AUC (thresholds 0-0.1),",
              "median wall seconds per pair (preprocessing cached). Measured by:", ""]
-    measured = [r.get("command") or commands.get(ds) for ds, rows in results.items() if not ds.startswith("_")
-                for r in rows.values() if "quoted" not in r]
-    lines += [f"    {c}" for c in dict.fromkeys(c for c in measured if c)]
+    measured = [r["command"] for rows in results.values() for r in rows.values() if "quoted" not in r]
+    lines += [f"    {c}" for c in dict.fromkeys(measured)]
     lines += ["",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads 1.", "",
              "| dataset | method | pairs | error x100 | AUC | s / pair |", "|---|---|---|---|---|---|"]
     for ds, rows in results.items():
-        if ds.startswith("_"):
-            continue
         for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first
             if "quoted" in r:
                 lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - |")
@@ -168,12 +165,7 @@ def main():
     names = []
     for ds in args.datasets.split(","):
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
-    commands = results.setdefault("_commands", {})
-    for ds in ([] if args.markdown_only else names):
-        for r in results.get(ds, {}).values():  # rows kept from an earlier run keep its command
-            if "quoted" not in r and "command" not in r and ds in commands:
-                r["command"] = commands[ds]
-        commands[ds] = cmd
+    for ds in ([] if args.markdown_only else names):  # each measured row records its command
         pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
         model = "smal" if ds == "smal" and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust"
@@ -199,10 +191,8 @@ def main():
         with open(res_path, "w") as fh:
             json.dump(results, fh, indent=1)
     if not args.no_markdown:
-        replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Accuracy", write_markdown(results, commands))
+        replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Accuracy", write_markdown(results))
     for ds, rows in results.items():
-        if ds.startswith("_"):
-            continue
         for m, r in rows.items():
             print(ds, m, r.get("error", r.get("quoted")))
 

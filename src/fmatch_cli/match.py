@@ -91,12 +91,13 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
+    # pair_loss indexes features by the sample; here they are already the sampled rows
+    local = lambda smp: Sample(torch.arange(smp.idx.numel(), device=smp.idx.device), smp.evecs, smp.pinv)
     for _ in range(steps):
         A_a, A_b = (P @ W.T + one[:, None] * bias[None, :] for P, one in proj)  # (k, c)
         C_ab, C_ba = tuned.fmaps_from_coefs(A_a, A_b, ops_a, ops_b)
         smp_b, smp_a = sample_shape(ops_b, sample, gen), sample_shape(ops_a, sample, gen)
         F_b, F_a = net.last(hid[1][smp_b.idx]), net.last(hid[0][smp_a.idx])   # (s, c): sampled rows only
-        local = lambda smp: Sample(torch.arange(smp.idx.numel(), device=smp.idx.device), smp.evecs, smp.pinv)
         loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, local(smp_b), local(smp_a), partial_y=partial_a)
         _adam_step(opt, loss, params)
     return tuned.eval()
@@ -109,7 +110,6 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     its first `refine` eigenfunctions to all k (0: no refinement). Chunked, no n x n matrix;
     on a B larger than max_targets the feature search runs over a random subset of B, and the
     refinement's searches descend over B's edges to full resolution."""
-    targets = None
     if faces_b is not None and ops_b.n > max_targets:
         targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
         p2p_ab = targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
