@@ -88,7 +88,8 @@ class TestMatchMechanics(unittest.TestCase):
 
         model, cfg = load_model(self.model)
         ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), self.cache)[1]) for f in self.files[:2]]
-        fast = test_time_adapt(model, ops[0], ops[1], 4, sample=200, scope="last")
+        fast, (F_a_fast, F_b_fast) = test_time_adapt(model, ops[0], ops[1], 4, sample=200, scope="last",
+                                                     return_features=True)
         ref = copy.deepcopy(model).train()
         net = ref.net
         with torch.no_grad():
@@ -103,6 +104,9 @@ class TestMatchMechanics(unittest.TestCase):
         for (name, a), b in zip(fast.state_dict().items(), ref.state_dict().values()):
             np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-6, err_msg=name)
         self.assertFalse(torch.equal(fast.net.last.weight, model.net.last.weight))  # it did adapt
+        with torch.no_grad():  # the features it returns are the adapted model's
+            for F, o in ((F_a_fast, ops[0]), (F_b_fast, ops[1])):
+                np.testing.assert_allclose(F.numpy(), fast.features(o).numpy(), rtol=1e-4, atol=1e-5)
 
     def test_batch_resumes_and_reports_a_broken_pair(self):
         d = tempfile.mkdtemp(dir=self.tmp.name)

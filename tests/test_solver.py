@@ -8,7 +8,7 @@ import torch
 torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
 
 from fmatch_cli.maps import fmap_to_p2p, nn_query, p2p_to_fmap
-from fmatch_cli.nn.fmap_solver import RegularizedFMSolver, resolvent_mask, safe_pow
+from fmatch_cli.nn.fmap_solver import RegularizedFMSolver, _RowSolve, resolvent_mask, safe_pow
 
 
 def _shape_pair(n=300, k=20, seed=0):
@@ -56,6 +56,27 @@ class TestSolver(unittest.TestCase):
             np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-7, atol=1e-10)
         a, b = A_x[:5, :7].detach().requires_grad_(), A_y[:5, :7].detach().requires_grad_()
         self.assertTrue(torch.autograd.gradcheck(lambda a, b: solver(a, b, ev[:5], ev[:5] * 1.1), (a, b)))
+
+    def test_row_solve_cpu_path_and_fallback_match_a_dense_solve(self):
+        """The per-row LAPACK path (positive definite systems) and the batched LU fallback (a
+        system that is not positive definite) give the dense solve's values and gradients."""
+        torch.manual_seed(3)
+        k = 9
+        for indefinite in (False, True):
+            A = torch.randn(k, 2 * k, dtype=torch.float64)
+            S = A @ A.T - (30.0 * torch.eye(k, dtype=torch.float64) if indefinite else 0)
+            S.requires_grad_()
+            D = torch.rand(k, k, dtype=torch.float64, requires_grad=True)
+            B = torch.randn(k, k, dtype=torch.float64, requires_grad=True)
+            lam = torch.tensor(2.0, dtype=torch.float64, requires_grad=True)
+            W = torch.randn(k, k, dtype=torch.float64)
+            X = _RowSolve.apply(S, D, B, lam)
+            ref = torch.linalg.solve(S.unsqueeze(0) + lam * torch.diag_embed(D), B.unsqueeze(-1)).squeeze(-1)
+            np.testing.assert_allclose(X.detach().numpy(), ref.detach().numpy(), rtol=1e-9, atol=1e-9)
+            g1 = torch.autograd.grad((X * W).sum(), (S, D, B, lam))
+            g2 = torch.autograd.grad((ref * W).sum(), (S, D, B, lam))
+            for a, b in zip(g1, g2):
+                np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-7, atol=1e-9)
 
     def test_gradients_reach_lambda_and_gamma(self):
         torch.manual_seed(2)

@@ -12,19 +12,19 @@ import torch
 from .nn.fmap_solver import _RowSolve
 
 
-def _chunk(n_cols: int, budget: int = 1 << 24) -> int:
-    """Rows per chunk so that a (rows, n_cols) float32 block stays near 64 MB."""
+def _chunk(n_cols: int, budget: int = 1 << 22) -> int:
+    """Rows per chunk so that a (rows, n_cols) float32 block stays near 16 MB (cache-friendly)."""
     return max(1, min(4096, budget // max(n_cols, 1)))
 
 
 def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
     """For each row of query (n_q, d), the index of its nearest row of database (n_d, d)."""
     d2 = (database * database).sum(1)
+    db_t = database.T.contiguous()
     out = torch.empty(query.shape[0], dtype=torch.long, device=query.device)
     chunk = chunk or _chunk(database.shape[0])
-    for s in range(0, query.shape[0], chunk):
-        q = query[s:s + chunk]
-        out[s:s + chunk] = (d2[None, :] - 2 * q @ database.T).argmin(1)
+    for s in range(0, query.shape[0], chunk):  # |b|^2 - 2 q.b in one pass (|q|^2 is constant)
+        out[s:s + chunk] = torch.addmm(d2, query[s:s + chunk], db_t, alpha=-2).argmin(1)
     return out
 
 

@@ -34,9 +34,11 @@ class MatchResult:
 
 
 def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: float = 1e-3, seed: int = 0,
-                    partial_a=None, scope: str = "last"):
+                    partial_a=None, scope: str = "last", return_features: bool = False):
     """A copy of the model adapted to one pair by `steps` Adam steps of the unsupervised loss
     (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape.
+    return_features: return (model, (F_a, F_b)), the adapted model's features (n, c) of both
+    shapes, made from the frozen hidden features that TTA computed anyway.
 
     scope "all" adapts every weight; "head" adapts the last DiffusionNet block, the output
     layer and the solver's lambda and gamma, on hidden features of the first blocks computed
@@ -44,11 +46,15 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
     and the solver, on the hidden features of all blocks computed once.
     """
     if steps <= 0:
-        return model
+        if not return_features:
+            return model
+        with torch.no_grad():
+            return model, (model.features(ops_a), model.features(ops_b))
     tuned = copy.deepcopy(model).train()
     net = tuned.net
     if scope == "last":
-        return _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
+        tuned, feats = _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
+        return (tuned, feats) if return_features else tuned
     if scope == "head":
         start = len(net.blocks) - 1
         with torch.no_grad():
@@ -69,7 +75,11 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops_b, sample, gen),
                             sample_shape(ops_a, sample, gen), partial_y=partial_a)
         _adam_step(opt, loss, params)
-    return tuned.eval()
+    tuned.eval()
+    if not return_features:
+        return tuned
+    with torch.no_grad():
+        return tuned, feats()
 
 
 def _adam_step(opt, loss, params):
@@ -82,7 +92,8 @@ def _adam_step(opt, loss, params):
 def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
     """TTA of the output layer and the solver only. The output layer is linear, F = H W^T + b,
     so Phi^+ F = (Phi^+ H) W^T + (Phi^+ 1) b^T comes from (k, width) projections made once, and
-    the loss needs F only on the sampled vertices: a step's cost does not depend on n."""
+    the loss needs F only on the sampled vertices: a step's cost does not depend on n.
+    Returns (model, (F_a, F_b)) with the adapted features of all vertices."""
     net = tuned.net
     with torch.no_grad():
         hid = [net.trunk(o, len(net.blocks)) for o in (ops_a, ops_b)]          # (n, width) each
@@ -100,7 +111,8 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
         F_b, F_a = net.last(hid[1][smp_b.idx]), net.last(hid[0][smp_a.idx])   # (s, c): sampled rows only
         loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, local(smp_b), local(smp_a), partial_y=partial_a)
         _adam_step(opt, loss, params)
-    return tuned.eval()
+    with torch.no_grad():
+        return tuned.eval(), (net.last(hid[0]), net.last(hid[1]))
 
 
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000,
@@ -156,11 +168,10 @@ class Matcher:
             t["tta"] = t["features"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            model = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
-                                    scope=self.tta_scope)
+            model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
+                                                scope=self.tta_scope, return_features=True)
             t["tta"] = time.perf_counter()
             with torch.no_grad():
-                F_a, F_b = model.features(ops_a), model.features(ops_b)
                 p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, refine=self.refine)
                 p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, refine=self.refine)[0] if both else None
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, refine=self.refine, **model.learned())

@@ -190,9 +190,11 @@ def read_off(path):
     if any(len(r) < 3 for r in vrows):
         _fail(path, "a vertex line has fewer than 3 coordinates")
     verts = _floats(path, [r[:3] for r in vrows], "vertex coordinates").reshape(-1, 3)
+    frows = [ln.split() for ln in lines[pos + nv:pos + nv + nf]]
+    if all(len(r) == 4 and r[0] == "3" for r in frows):  # all plain triangles: one conversion
+        return verts, _ints(path, [r[1:] for r in frows], "face indices").reshape(-1, 3)
     counts, flat = [], []
-    for ln in lines[pos + nv:pos + nv + nf]:
-        tok = ln.split()
+    for tok, ln in zip(frows, lines[pos + nv:pos + nv + nf]):
         cnt = _ints(path, tok[:1], "face lines")[0]
         if cnt < 3 or len(tok) < cnt + 1:
             _fail(path, f"bad face line '{ln[:40]}' (needs a count >= 3 and that many indices)")

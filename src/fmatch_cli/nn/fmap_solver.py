@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -30,37 +31,88 @@ def resolvent_mask(evals_x: torch.Tensor, evals_y: torch.Tensor, gamma: torch.Te
     return re ** 2 + im ** 2
 
 
+def _cpu_row_cholesky(S: torch.Tensor, D: torch.Tensor, B: torch.Tensor, lam: float):
+    """The k systems factored and solved one by one with LAPACK (CPU, float32/64).
+
+    Each system S + lam diag(D[i]) is formed in a (k, k) slot that potrf overwrites with its
+    factor, so the (k, k, k) batch is written once; torch's batched Cholesky makes several
+    extra (k, k, k) copies (diag_embed, add, clone, tril), which at k = 200 cost more than the
+    factorisations themselves on a memory-bound CPU. Returns (factors (k, k, k) or None when a
+    system is not positive definite, X (k, k))."""
+    from scipy.linalg import lapack
+
+    potrf, potrs = (lapack.spotrf, lapack.spotrs) if S.dtype == torch.float32 else (lapack.dpotrf, lapack.dpotrs)
+    S_np = S.detach().numpy()
+    lamD = (lam * D.detach()).numpy()
+    B_np = B.detach().numpy()
+    k = S_np.shape[0]
+    fac = np.empty((D.shape[0], k, k), dtype=S_np.dtype)
+    X = np.empty(B_np.shape, dtype=S_np.dtype)
+    for i in range(D.shape[0]):
+        K = fac[i]
+        K[...] = S_np
+        K.flat[::k + 1] += lamD[i]
+        # K.T is the Fortran-ordered view of the same symmetric matrix: factored in place
+        c, info = potrf(K.T, lower=1, clean=0, overwrite_a=1)
+        if info != 0:
+            return None, None
+        X[i] = potrs(c, B_np[i], lower=1)[0]
+    return fac, torch.from_numpy(X)
+
+
+def _cpu_row_cholesky_solve(fac: np.ndarray, G: torch.Tensor) -> torch.Tensor:
+    from scipy.linalg import lapack
+
+    potrs = lapack.spotrs if fac.dtype == np.float32 else lapack.dpotrs
+    G_np = G.detach().contiguous().numpy()
+    U = np.empty(G_np.shape, dtype=fac.dtype)
+    for i in range(G_np.shape[0]):
+        U[i] = potrs(fac[i].T, G_np[i], lower=1)[0]
+    return torch.from_numpy(U)
+
+
 class _RowSolve(torch.autograd.Function):
     """X[i] = (S + lam * diag(D[i]))^-1 B[i] for all rows i, S (k, k) SPD-ish, D, B (k, k).
 
     The backward pass reuses the forward factorisation: with U[i] = K_i^-1 G[i],
     dB = U, dS = -U^T X, dD = -lam * U * X, dlam = -sum(U * X * D). This avoids
-    autograd's dense (k, k, k) gradient of the batched factorisation.
+    autograd's dense (k, k, k) gradient of the batched factorisation. On the CPU the rows
+    are factored one by one with LAPACK (see _cpu_row_cholesky); elsewhere, or when a system
+    is not positive definite, batched torch calls (LU for the latter).
     """
 
     @staticmethod
     def forward(ctx, S, D, B, lam):
+        ctx.mode = None
+        if S.device.type == "cpu" and S.dtype in (torch.float32, torch.float64):
+            fac, X = _cpu_row_cholesky(S, D, B, float(lam))
+            if fac is not None:
+                ctx.mode, ctx.fac = "cpu", fac
+                ctx.save_for_backward(X, D, lam)
+                return X
         systems = S.unsqueeze(0) + lam * torch.diag_embed(D)          # (k, k, k)
         L, info = torch.linalg.cholesky_ex(systems)
         if bool((info > 0).any()):  # not positive definite: LU for every row
             LU, piv = torch.linalg.lu_factor(systems)
             X = torch.linalg.lu_solve(LU, piv, B.unsqueeze(-1)).squeeze(-1)
-            ctx.save_for_backward(LU, piv, X, D, lam)
-            ctx.lu = True
+            ctx.save_for_backward(X, D, lam, LU, piv)
+            ctx.mode = "lu"
         else:
             X = torch.cholesky_solve(B.unsqueeze(-1), L).squeeze(-1)
-            ctx.save_for_backward(L, X, D, lam)
-            ctx.lu = False
+            ctx.save_for_backward(X, D, lam, L)
+            ctx.mode = "cholesky"
         return X
 
     @staticmethod
     def backward(ctx, G):
-        if ctx.lu:
-            LU, piv, X, D, lam = ctx.saved_tensors
+        X, D, lam, *fac = ctx.saved_tensors
+        if ctx.mode == "cpu":
+            U = _cpu_row_cholesky_solve(ctx.fac, G).to(G.dtype)
+        elif ctx.mode == "lu":
+            LU, piv = fac
             U = torch.linalg.lu_solve(LU, piv, G.unsqueeze(-1), adjoint=True).squeeze(-1)
         else:
-            L, X, D, lam = ctx.saved_tensors
-            U = torch.cholesky_solve(G.unsqueeze(-1), L).squeeze(-1)
+            U = torch.cholesky_solve(G.unsqueeze(-1), fac[0]).squeeze(-1)
         UX = U * X
         return -U.T @ X, -lam * UX, U, -(UX * D).sum()
 
