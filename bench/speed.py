@@ -1,6 +1,6 @@
 """Speed benchmark: preprocessing, match without / with TTA, and a training step, by mesh size.
 
-    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15] [--train-steps 3]
+    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15,30] [--train-steps 3]
 
 Meshes: ~5k is FAUST_r tr_reg_080 -> 085 (or the 3k CC0 examples without the data); ~50k and
 ~200k are the CC0 MakeHuman body (13k vertices) Loop-subdivided once and twice, rest -> run pose. Each measurement runs the real
@@ -70,6 +70,36 @@ def timed(cmd, env):
     return dt, usage.ru_maxrss / 1024.0
 
 
+def batch_pairs(size: str, a: str, b: str) -> list[tuple[str, str]]:
+    """Pairs for the batch-mode column: ten FAUST_r test pairs at 5k where the data is present,
+    else the pair both ways round."""
+    data = os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
+    off = os.path.join(data, "FAUST_r", "off")
+    if size == "5k" and os.path.isdir(off):
+        return [(os.path.join(off, f"tr_reg_{80 + i:03d}.off"), os.path.join(off, f"tr_reg_{90 + i:03d}.off"))
+                for i in range(10)]
+    return [(a, b), (b, a)]
+
+
+def batch_seconds_per_pair(fm, pairs, tmp, env, repeats: int) -> float:
+    """Median over repeats of (T(all pairs) - T(first pair)) / (pairs - 1) for one
+    `fmatch match --pairs` process each, warm cache, no TTA: the cost of one more pair in a
+    batch, without process start, imports and model load."""
+    files = []
+    for n in (1, len(pairs)):
+        f = os.path.join(tmp, f"pairs{n}.txt")
+        with open(f, "w") as fh:
+            fh.writelines(f"{x} {y}\n" for x, y in pairs[:n])
+        files.append(f)
+    run = lambda f, d: timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, d), "--tta", "0", "-q"], env)[0]
+    run(files[1], "batch-warmup")  # fills the cache for every shape
+    per = []
+    for r in range(repeats):
+        t1, tn = run(files[0], f"b1-{r}"), run(files[1], f"bn-{r}")
+        per.append((tn - t1) / (len(pairs) - 1))
+    return statistics.median(per)
+
+
 def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
     """Child process: prints the median seconds of `steps` training steps on the pair (a, b)
     and its own peak memory, as JSON."""
@@ -103,8 +133,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5k,50k,200k")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--tta", type=int, default=15)
+    ap.add_argument("--tta", default="15,30", help="TTA step counts, comma-separated (one column each)")
     ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
+    ap.add_argument("--train-max-vertices", type=int, default=60000,
+                    help="no training step above this size (its autograd memory grows ~170 KB per vertex: "
+                         "8.6 GB at 53k, so ~34 GB at 200k, more than these machines have)")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the section from speed.json")
     args = ap.parse_args()
     fm = [sys.executable, "-m", "fmatch_cli.cli"]
@@ -115,23 +148,34 @@ def main():
             results = json.load(fh)
     if args.markdown_only:
         return write_markdown(results)
-    results["_command"] = "python bench/speed.py " + " ".join(sys.argv[1:])
+    command = "python bench/speed.py " + " ".join(sys.argv[1:])
+    results.pop("_command", None)  # older files: one command for all rows
+    from fmatch_cli.mesh import load_mesh
+
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
             a, b = make_meshes(size, tmp)
             env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, f"cache-{size}"))
             row = {}
-            cold, warm, tta = [], [], []
+            cold, warm = [], []
+            ttas = [int(x) for x in str(args.tta).split(",") if x]
+            tta = {n: [] for n in ttas}
             for r in range(args.repeats):
                 env_cold = dict(env, FMATCH_CACHE=os.path.join(tmp, f"cold-{size}-{r}"))
                 cold.append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "c.txt"), "--tta", "0", "-q"], env_cold))
+            timed(fm + ["preprocess", a, b, "-q"], env)  # fills the warm cache (untimed)
             for _ in range(args.repeats):
                 warm.append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "c.txt"), "--tta", "0", "-q"], env))
             for _ in range(args.repeats if size == "5k" else 1):  # TTA runs are long: once above 5k
-                tta.append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "c.txt"), "--tta", str(args.tta), "-q"],
-                                 env))
+                for n in ttas:
+                    tta[n].append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "c.txt"), "--tta", str(n), "-q"],
+                                        env))
             step_s = None
-            if args.train_steps:  # warm cache: the step alone, after one warm-up step
+            n_vertices = load_mesh(a).n_vertices
+            if args.train_steps and n_vertices > args.train_max_vertices:
+                row["note"] = (f"no training step: {n_vertices} vertices > --train-max-vertices "
+                               f"{args.train_max_vertices} (memory)")
+            elif args.train_steps:  # warm cache: the step alone, after one warm-up step
                 r = subprocess.run([sys.executable, __file__, "--train-step-child", a, b, str(args.train_steps)],
                                    env=env, capture_output=True, text=True)
                 if r.returncode != 0:
@@ -140,14 +184,17 @@ def main():
             med = lambda xs: statistics.median(x[0] for x in xs)
             row["match, cold cache (preprocess both + match, no TTA)"] = med(cold)
             row["match, warm cache, no TTA"] = med(warm)
-            row[f"match, warm cache, TTA {args.tta}"] = med(tta)
-            row["peak MB (TTA run)"] = max(x[1] for x in tta)
+            for n in ttas:
+                row[f"match, warm cache, TTA {n}"] = med(tta[n])
+            if size == "5k":
+                row["batch (--pairs), warm, no TTA, s per pair"] = batch_seconds_per_pair(
+                    fm, batch_pairs(size, a, b), tmp, env, args.repeats)
+            row["peak MB (match runs)"] = max(x[1] for x in cold + warm + [t for n in ttas for t in tta[n]])
             if step_s is not None:
                 row["training step (s)"] = step_s["seconds"]
                 row["training step peak MB"] = step_s["peak_mb"]
-            from fmatch_cli.mesh import load_mesh
-
-            row["vertices"] = load_mesh(a).n_vertices
+            row["vertices"] = n_vertices
+            row["command"] = command
             results[size] = row
             print(size, json.dumps(row), flush=True)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
@@ -158,16 +205,20 @@ def main():
 
 def write_markdown(results):
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
-             "(model load included), peak resident memory. Regenerated by:", "",
-             "    " + results.get("_command", "python bench/speed.py"), "",
+             "(model load included), peak resident memory. Each row's command is listed below the table.", "",
              f"Machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1.", ""]
     rows = {k: v for k, v in results.items() if not k.startswith("_")}
-    keys = list(dict.fromkeys(k for row in rows.values() for k in row if k != "vertices"))
+    skip = ("vertices", "command", "note")
+    keys = list(dict.fromkeys(k for row in rows.values() for k in row if k not in skip))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
     lines.append("|---|---|" + "---|" * len(keys))
     for size, row in rows.items():
         cells = [f"{row[k]:.2f}" if k in row else "not run" for k in keys]
         lines.append(f"| {size} | {row['vertices']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for size, row in rows.items():
+        lines.append(f"- {size}: `{row.get('command', results.get('_command', 'python bench/speed.py'))}`"
+                     + (f"; {row['note']}" if row.get("note") else ""))
     sys.path.insert(0, HERE)
     from accuracy import replace_section
 

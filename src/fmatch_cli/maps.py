@@ -40,12 +40,13 @@ def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) 
 
 
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
-                max_targets: int = 20000) -> torch.Tensor:
+                max_targets: int = 20000, nbrs: torch.Tensor | None = None) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
     spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a].
 
     For B larger than max_targets (with faces_b given), the search runs over a random subset
-    of B and each match then descends greedily over B's edges to a local nearest vertex.
+    of B and each match then descends greedily over B's edges to a local nearest vertex
+    (nbrs: B's `neighbours` table, when the caller has it already).
     """
     k = C_ba.shape[0]
     query, base = evecs_a[:, :k] @ C_ba, evecs_b[:, :k]
@@ -54,14 +55,17 @@ def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor
         return nn_query(query, base)
     sub = torch.randperm(n_b, generator=torch.Generator().manual_seed(0))[:max_targets].to(base.device)
     start = sub[nn_query(query, base[sub])]
-    return greedy_descent(query, base, start, neighbours(faces_b, n_b).to(base.device))
+    if nbrs is None:
+        nbrs = neighbours(faces_b, n_b)
+    return greedy_descent(query, base, start, nbrs.to(base.device))
 
 
 def neighbours(faces, n: int) -> torch.Tensor:
     """(n, 1 + max_degree): each vertex itself, then its neighbours (padded with itself)."""
     f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
     e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = torch.unique(torch.cat([e, e.flip(1)]), dim=0)
+    key = torch.unique(torch.cat([e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0]]))  # sorted, as (i, j)
+    e = torch.stack([key // n, key % n], 1)
     deg = torch.bincount(e[:, 0], minlength=n)
     width = int(deg.max()) if len(e) else 1
     slot = torch.arange(len(e)) - torch.repeat_interleave(torch.cumsum(deg, 0) - deg, deg)
@@ -71,19 +75,22 @@ def neighbours(faces, n: int) -> torch.Tensor:
 
 
 def greedy_descent(query, base, start, nbrs, max_iter: int = 100, chunk: int = 8192) -> torch.Tensor:
-    """Move each match to its neighbour nearest to the query until none is nearer."""
+    """Move each match to its neighbour nearest to the query until none is nearer. Only the
+    matches that moved in the last round are examined again."""
     cur = start.clone()
+    b2 = (base * base).sum(1)
     for s in range(0, query.shape[0], chunk):
-        q = query[s:s + chunk]
-        c = cur[s:s + chunk]
+        rows = torch.arange(s, min(s + chunk, query.shape[0]), device=query.device)
+        c = cur[rows]
         for _ in range(max_iter):
             cand = nbrs[c]                                              # (m, width)
-            d = ((base[cand] - q[:, None, :]) ** 2).sum(-1)
+            d = b2[cand] - 2 * torch.bmm(base[cand], query[rows][:, :, None]).squeeze(2)
             nxt = cand.gather(1, d.argmin(1, keepdim=True)).squeeze(1)
-            if torch.equal(nxt, c):
+            moved = nxt != c
+            cur[rows] = nxt
+            if not bool(moved.any()):
                 break
-            c = nxt
-        cur[s:s + chunk] = c
+            rows, c = rows[moved], nxt[moved]
     return cur
 
 
@@ -111,11 +118,12 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
     faces_b, max_targets: as fmap_to_p2p, for a large B."""
     k = C_ba.shape[0]
-    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets)
+    nbrs = neighbours(faces_b, evecs_b.shape[0]) if faces_b is not None and evecs_b.shape[0] > max_targets else None
+    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs)
     while k < k_final:
         k = min(k + step, k_final)
         C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k], evecs_b[:, :k])
-        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets)
+        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs)
     return p2p, C_ba
 
 

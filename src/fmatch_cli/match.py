@@ -165,22 +165,23 @@ class Matcher:
                     partial=bool(partial))
         if self.method == "zoomout":
             C_ba, p2p_ab, p2p_ba = self._zoomout(ops_a, ops_b, both)
-            t["tta"] = t["features"] = time.perf_counter()
+            t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
             model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
                                                 scope=self.tta_scope, return_features=True)
-            t["tta"] = time.perf_counter()
+            t["network"] = time.perf_counter()
             with torch.no_grad():
                 p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, refine=self.refine)
                 p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, refine=self.refine)[0] if both else None
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, refine=self.refine, **model.learned())
-            t["features"] = time.perf_counter()
+            t["map"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
                           C_ba=C_ba.cpu().numpy(), info=info)
-        res.seconds = dict(preprocess=t["preprocess"] - t["start"], tta=t["tta"] - t["preprocess"],
-                           inference=t["features"] - t["tta"], total=time.perf_counter() - t["start"])
+        # network: TTA steps and the features; map: point-map extraction and refinement
+        res.seconds = dict(preprocess=t["preprocess"] - t["start"], network=t["network"] - t["preprocess"],
+                           map=t["map"] - t["network"], total=time.perf_counter() - t["start"])
         return res
 
     def _zoomout(self, ops_a, ops_b, both):
