@@ -108,6 +108,21 @@ class TestMatchMechanics(unittest.TestCase):
             for F, o in ((F_a_fast, ops[0]), (F_b_fast, ops[1])):
                 np.testing.assert_allclose(F.numpy(), fast.features(o).numpy(), rtol=1e-4, atol=1e-5)
 
+    def test_tta_adam_matches_torch_adam(self):
+        from fmatch_cli.match import Adam
+
+        torch.manual_seed(0)
+        w1 = torch.randn(5, 3, requires_grad=True)
+        w2 = w1.detach().clone().requires_grad_()
+        ours, ref = Adam([w1], lr=0.01), torch.optim.Adam([w2], lr=0.01)
+        target = torch.randn(5, 3)
+        for _ in range(20):
+            for w, opt in ((w1, ours), (w2, ref)):
+                opt.zero_grad()
+                ((w - target) ** 3).abs().sum().backward()
+                opt.step()
+        np.testing.assert_allclose(w1.detach().numpy(), w2.detach().numpy(), rtol=1e-6, atol=1e-7)
+
     def test_batch_resumes_and_reports_a_broken_pair(self):
         d = tempfile.mkdtemp(dir=self.tmp.name)
         broken = os.path.join(d, "broken.off")

@@ -66,7 +66,7 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         feats = lambda: (tuned.features(ops_a), tuned.features(ops_b))
     else:
         raise FmatchError(f"unknown TTA scope '{scope}' (head, last, all)")
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(steps):
         F_a, F_b = feats()
@@ -80,6 +80,33 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         return tuned
     with torch.no_grad():
         return tuned, feats()
+
+
+class Adam:
+    """Adam (Kingma and Ba 2015) with torch.optim.Adam's update, for the few tensors TTA adapts.
+    torch.optim's first optimiser in a process imports torch._dynamo (about 2 s here), which
+    a one-pair `fmatch match --tta` would pay every time."""
+
+    def __init__(self, params, lr: float = 1e-3, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.betas, self.eps, self.t = list(params), lr, betas, eps, 0
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+
+    def zero_grad(self, set_to_none: bool = True):
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self):
+        self.t += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        for p, m, v in zip(self.params, self.m, self.v):
+            if p.grad is None:
+                continue
+            m.mul_(b1).add_(p.grad, alpha=1 - b1)
+            v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+            p.addcdiv_(m, (v.sqrt() / c2 ** 0.5).add_(self.eps), value=-self.lr / c1)
 
 
 def _adam_step(opt, loss, params):
@@ -99,7 +126,7 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
         hid = [net.trunk(o, len(net.blocks)) for o in (ops_a, ops_b)]          # (n, width) each
         proj = [(o.evecs_trans @ h, o.evecs_trans.sum(1)) for o, h in zip((ops_a, ops_b), hid)]
     params = list(net.last.parameters()) + list(tuned.solver.parameters())
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
     # pair_loss indexes features by the sample; here they are already the sampled rows
