@@ -203,10 +203,21 @@ def main():
     write_markdown(results)
 
 
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for ln in fh:
+                if ln.startswith("model name"):
+                    return f"{ln.split(':', 1)[1].strip()} ({platform.machine()})"
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def write_markdown(results):
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
              "(model load included), peak resident memory. Each row's command is listed below the table.", "",
-             f"Machine: {platform.machine()}, {os.cpu_count()} cores, torch threads 1.", ""]
+             f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", ""]
     rows = {k: v for k, v in results.items() if not k.startswith("_")}
     skip = ("vertices", "command", "note")
     keys = list(dict.fromkeys(k for row in rows.values() for k in row if k not in skip))
