@@ -85,7 +85,7 @@ class _RowSolve(torch.autograd.Function):
     def forward(ctx, S, D, B, lam):
         ctx.mode = None
         if S.device.type == "cpu" and S.dtype in (torch.float32, torch.float64):
-            fac, X = _cpu_row_cholesky(S, D, B, float(lam))
+            fac, X = _cpu_row_cholesky(S, D, B, float(lam.detach()))
             if fac is not None:
                 ctx.mode, ctx.fac = "cpu", fac
                 ctx.save_for_backward(X, D, lam)
