@@ -100,6 +100,18 @@ def subset(pairs, m):
     return [pairs[i] for i in idx]
 
 
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo where there is one, with the architecture."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for ln in fh:
+                if ln.startswith("model name"):
+                    return f"{ln.split(':', 1)[1].strip()} ({platform.machine()})"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def write_markdown(results):
     lines = ["## Accuracy", "",
              "Mean geodesic error x100 (unit area, Dijkstra on the edge graph), PCK AUC (thresholds 0-0.1),",
@@ -107,7 +119,7 @@ def write_markdown(results):
     measured = [r["command"] for rows in results.values() for r in rows.values() if "quoted" not in r]
     lines += [f"    {c}" for c in dict.fromkeys(measured)]
     lines += ["",
-             f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads 1.", "",
+             f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", "",
              "| dataset | method | pairs | error x100 | AUC | s / pair |", "|---|---|---|---|---|---|"]
     for ds, rows in results.items():
         for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first

@@ -203,18 +203,10 @@ def main():
     write_markdown(results)
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for ln in fh:
-                if ln.startswith("model name"):
-                    return f"{ln.split(':', 1)[1].strip()} ({platform.machine()})"
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def write_markdown(results):
+    sys.path.insert(0, HERE)
+    from accuracy import cpu_name
+
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
              "(model load included), peak resident memory. Each row's command is listed below the table.", "",
              f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", ""]
@@ -230,7 +222,6 @@ def write_markdown(results):
     for size, row in rows.items():
         lines.append(f"- {size}: `{row.get('command', results.get('_command', 'python bench/speed.py'))}`"
                      + (f"; {row['note']}" if row.get("note") else ""))
-    sys.path.insert(0, HERE)
     from accuracy import replace_section
 
     replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Speed", "\n".join(lines) + "\n")
