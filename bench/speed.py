@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -149,16 +148,15 @@ def main():
     if args.markdown_only:
         return write_markdown(results)
     command = "python bench/speed.py " + " ".join(sys.argv[1:])
-    results.pop("_command", None)  # older files: one command for all rows
     from fmatch_cli.mesh import load_mesh
 
+    ttas = [int(x) for x in str(args.tta).split(",") if x]
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
             a, b = make_meshes(size, tmp)
             env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, f"cache-{size}"))
             row = {}
             cold, warm = [], []
-            ttas = [int(x) for x in str(args.tta).split(",") if x]
             tta = {n: [] for n in ttas}
             for r in range(args.repeats):
                 env_cold = dict(env, FMATCH_CACHE=os.path.join(tmp, f"cold-{size}-{r}"))
@@ -210,17 +208,16 @@ def write_markdown(results):
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
              "(model load included), peak resident memory. Each row's command is listed below the table.", "",
              f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", ""]
-    rows = {k: v for k, v in results.items() if not k.startswith("_")}
     skip = ("vertices", "command", "note")
-    keys = list(dict.fromkeys(k for row in rows.values() for k in row if k not in skip))
+    keys = list(dict.fromkeys(k for row in results.values() for k in row if k not in skip))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
     lines.append("|---|---|" + "---|" * len(keys))
-    for size, row in rows.items():
+    for size, row in results.items():
         cells = [f"{row[k]:.2f}" if k in row else "not run" for k in keys]
         lines.append(f"| {size} | {row['vertices']} | " + " | ".join(cells) + " |")
     lines.append("")
-    for size, row in rows.items():
-        lines.append(f"- {size}: `{row.get('command', results.get('_command', 'python bench/speed.py'))}`"
+    for size, row in results.items():
+        lines.append(f"- {size}: `{row['command']}`"
                      + (f"; {row['note']}" if row.get("note") else ""))
     from accuracy import replace_section
 

@@ -88,8 +88,7 @@ class TestMatchMechanics(unittest.TestCase):
 
         model, cfg = load_model(self.model)
         ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), self.cache)[1]) for f in self.files[:2]]
-        fast, (F_a_fast, F_b_fast) = test_time_adapt(model, ops[0], ops[1], 4, sample=200, scope="last",
-                                                     return_features=True)
+        fast, (F_a_fast, F_b_fast) = test_time_adapt(model, ops[0], ops[1], 4, sample=200, scope="last")
         ref = copy.deepcopy(model).train()
         net = ref.net
         with torch.no_grad():

@@ -34,11 +34,11 @@ class MatchResult:
 
 
 def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: float = 1e-3, seed: int = 0,
-                    partial_a=None, scope: str = "last", return_features: bool = False):
-    """A copy of the model adapted to one pair by `steps` Adam steps of the unsupervised loss
-    (gradient norm clipped to 1). partial_a: diagonal target (k,) when A is a partial shape.
-    return_features: return (model, (F_a, F_b)), the adapted model's features (n, c) of both
-    shapes, made from the frozen hidden features that TTA computed anyway.
+                    partial_a=None, scope: str = "last"):
+    """(model, (F_a, F_b)): a copy of the model adapted to one pair by `steps` Adam steps of the
+    unsupervised loss (gradient norm clipped to 1), and its features (n, c) of both shapes, made
+    from the frozen hidden features that TTA computed anyway. partial_a: diagonal target (k,)
+    when A is a partial shape.
 
     scope "all" adapts every weight; "head" adapts the last DiffusionNet block, the output
     layer and the solver's lambda and gamma, on hidden features of the first blocks computed
@@ -46,15 +46,12 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
     and the solver, on the hidden features of all blocks computed once.
     """
     if steps <= 0:
-        if not return_features:
-            return model
         with torch.no_grad():
             return model, (model.features(ops_a), model.features(ops_b))
     tuned = copy.deepcopy(model).train()
     net = tuned.net
     if scope == "last":
-        tuned, feats = _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
-        return (tuned, feats) if return_features else tuned
+        return _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
     if scope == "head":
         start = len(net.blocks) - 1
         with torch.no_grad():
@@ -76,8 +73,6 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
                             sample_shape(ops_a, sample, gen), partial_y=partial_a)
         _adam_step(opt, loss, params)
     tuned.eval()
-    if not return_features:
-        return tuned
     with torch.no_grad():
         return tuned, feats()
 
@@ -196,7 +191,7 @@ class Matcher:
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
             model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
-                                                scope=self.tta_scope, return_features=True)
+                                                scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
                 p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, refine=self.refine)

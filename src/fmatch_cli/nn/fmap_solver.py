@@ -31,44 +31,44 @@ def resolvent_mask(evals_x: torch.Tensor, evals_y: torch.Tensor, gamma: torch.Te
     return re ** 2 + im ** 2
 
 
-def _cpu_row_cholesky(S: torch.Tensor, D: torch.Tensor, B: torch.Tensor, lam: float):
-    """The k systems factored and solved one by one with LAPACK (CPU, float32/64).
-
-    Each system S + lam diag(D[i]) is formed in a (k, k) slot that potrf overwrites with its
-    factor, so the (k, k, k) batch is written once; torch's batched Cholesky makes several
-    extra (k, k, k) copies (diag_embed, add, clone, tril), which at k = 200 cost more than the
-    factorisations themselves on a memory-bound CPU. Returns (factors (k, k, k) or None when a
-    system is not positive definite, X (k, k))."""
+def _lapack(dtype, name: str):
+    """scipy's LAPACK routine `name` ('potrf', 'potrs') for float32 or float64 arrays."""
     from scipy.linalg import lapack
 
-    potrf, potrs = (lapack.spotrf, lapack.spotrs) if S.dtype == torch.float32 else (lapack.dpotrf, lapack.dpotrs)
+    return getattr(lapack, ("s" if dtype in (torch.float32, np.float32) else "d") + name)
+
+
+def _cpu_row_factor(S: torch.Tensor, D: torch.Tensor, lam: float):
+    """Cholesky factors (k, k, k) of the k systems S + lam diag(D[i]), one by one with LAPACK,
+    or None when one is not positive definite.
+
+    Each system is formed in a (k, k) slot that potrf overwrites with its factor, so the
+    (k, k, k) batch is written once; torch's batched Cholesky makes several extra (k, k, k)
+    copies (diag_embed, add, clone, tril), which at k = 200 cost more than the factorisations
+    themselves on a memory-bound CPU."""
+    potrf = _lapack(S.dtype, "potrf")
     S_np = S.detach().numpy()
     lamD = (lam * D.detach()).numpy()
-    B_np = B.detach().numpy()
     k = S_np.shape[0]
     fac = np.empty((D.shape[0], k, k), dtype=S_np.dtype)
-    X = np.empty(B_np.shape, dtype=S_np.dtype)
     for i in range(D.shape[0]):
         K = fac[i]
         K[...] = S_np
         K.flat[::k + 1] += lamD[i]
         # K.T is the Fortran-ordered view of the same symmetric matrix: factored in place
-        c, info = potrf(K.T, lower=1, clean=0, overwrite_a=1)
-        if info != 0:
-            return None, None
-        X[i] = potrs(c, B_np[i], lower=1)[0]
-    return fac, torch.from_numpy(X)
+        if potrf(K.T, lower=1, clean=0, overwrite_a=1)[1] != 0:
+            return None
+    return fac
 
 
-def _cpu_row_cholesky_solve(fac: np.ndarray, G: torch.Tensor) -> torch.Tensor:
-    from scipy.linalg import lapack
-
-    potrs = lapack.spotrs if fac.dtype == np.float32 else lapack.dpotrs
-    G_np = G.detach().contiguous().numpy()
-    U = np.empty(G_np.shape, dtype=fac.dtype)
-    for i in range(G_np.shape[0]):
-        U[i] = potrs(fac[i].T, G_np[i], lower=1)[0]
-    return torch.from_numpy(U)
+def _cpu_row_solve(fac: np.ndarray, B: torch.Tensor) -> torch.Tensor:
+    """Rows X[i] = K_i^-1 B[i] from the factors of _cpu_row_factor."""
+    potrs = _lapack(fac.dtype, "potrs")
+    B_np = B.detach().contiguous().numpy()
+    X = np.empty(B_np.shape, dtype=fac.dtype)
+    for i in range(B_np.shape[0]):
+        X[i] = potrs(fac[i].T, B_np[i], lower=1)[0]
+    return torch.from_numpy(X)
 
 
 class _RowSolve(torch.autograd.Function):
@@ -77,7 +77,7 @@ class _RowSolve(torch.autograd.Function):
     The backward pass reuses the forward factorisation: with U[i] = K_i^-1 G[i],
     dB = U, dS = -U^T X, dD = -lam * U * X, dlam = -sum(U * X * D). This avoids
     autograd's dense (k, k, k) gradient of the batched factorisation. On the CPU the rows
-    are factored one by one with LAPACK (see _cpu_row_cholesky); elsewhere, or when a system
+    are factored one by one with LAPACK (see _cpu_row_factor); elsewhere, or when a system
     is not positive definite, batched torch calls (LU for the latter).
     """
 
@@ -85,8 +85,9 @@ class _RowSolve(torch.autograd.Function):
     def forward(ctx, S, D, B, lam):
         ctx.mode = None
         if S.device.type == "cpu" and S.dtype in (torch.float32, torch.float64):
-            fac, X = _cpu_row_cholesky(S, D, B, float(lam.detach()))
+            fac = _cpu_row_factor(S, D, float(lam.detach()))
             if fac is not None:
+                X = _cpu_row_solve(fac, B)
                 ctx.mode, ctx.fac = "cpu", fac
                 ctx.save_for_backward(X, D, lam)
                 return X
@@ -107,7 +108,7 @@ class _RowSolve(torch.autograd.Function):
     def backward(ctx, G):
         X, D, lam, *fac = ctx.saved_tensors
         if ctx.mode == "cpu":
-            U = _cpu_row_cholesky_solve(ctx.fac, G).to(G.dtype)
+            U = _cpu_row_solve(ctx.fac, G).to(G.dtype)
         elif ctx.mode == "lu":
             LU, piv = fac
             U = torch.linalg.lu_solve(LU, piv, G.unsqueeze(-1), adjoint=True).squeeze(-1)
