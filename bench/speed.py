@@ -135,8 +135,8 @@ def main():
     ap.add_argument("--tta", default="15,30", help="TTA step counts, comma-separated (one column each)")
     ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
     ap.add_argument("--train-max-vertices", type=int, default=60000,
-                    help="no training step above this size (its autograd memory grows ~170 KB per vertex: "
-                         "8.6 GB at 53k, so ~34 GB at 200k, more than these machines have)")
+                    help="no training step above this size (its autograd memory grows ~150 KB per vertex: "
+                         "7.3 GB at 50k, so ~30 GB at 200k, more than these machines have)")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the section from speed.json")
     args = ap.parse_args()
     fm = [sys.executable, "-m", "fmatch_cli.cli"]

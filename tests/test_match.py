@@ -180,15 +180,15 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 1.56, median 0.92; a random map scores ~50
-        self.assertLess(err.mean() * 100, 3.0)
-        self.assertLess(np.median(err) * 100, 2.0)
+        # measured with the shipped model: mean 0.52, median 0 (exact); a random map scores ~50
+        self.assertLess(err.mean() * 100, 1.5)
+        self.assertLess(np.median(err) * 100, 0.5)
 
     def test_refinement_and_the_large_mesh_path(self):
-        """ZoomOut keeps a good feature map good (these two meshes share their connectivity, which
-        favours the plain map; on FAUST_r's independent meshings ZoomOut lowers the error, see
-        README); the subset search for a large B (forced by max_targets < n) stays close to the
-        full search."""
+        """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
+        good feature map, plain ZoomOut keeps it about as good (these two meshes share their
+        connectivity, which favours the plain map); the subset search for a large B (forced by
+        max_targets < n) stays close to the full search."""
         from fmatch_cli.checkpoint import load_model
         from fmatch_cli.maps import feature_p2p
         from fmatch_cli.match import network_p2p
@@ -205,13 +205,15 @@ class TestShippedModel(unittest.TestCase):
             F_a, F_b = model.features(oa), model.features(ob)
             plain, C_plain = network_p2p(F_a, F_b, oa, ob, sb.faces, refine=0)
             refined, C = network_p2p(F_a, F_b, oa, ob, sb.faces)
+            zoomout, _ = network_p2p(F_a, F_b, oa, ob, sb.faces, feature_weight=0)
             subset, _ = network_p2p(F_a, F_b, oa, ob, sb.faces, max_targets=1500)
         self.assertTrue(torch.equal(plain, feature_p2p(F_a, F_b)))
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
-        # measured: plain 1.52, refined 1.56, subset of 1500 of 3012 targets 1.86
-        self.assertLess(err(refined), err(plain) + 0.5)
-        self.assertLess(err(subset), err(refined) + 1.0)
+        # measured: plain 1.57, plain ZoomOut 1.55, refined 0.52, subset of 1500 of 3012 targets 0.68
+        self.assertLess(err(refined), 0.7 * err(plain))
+        self.assertLess(err(zoomout), err(plain) + 0.5)
+        self.assertLess(err(subset), err(refined) + 0.5)
 
 
 if __name__ == "__main__":

@@ -91,7 +91,7 @@ class TestSolver(unittest.TestCase):
 
     def test_parametrisation_bounds(self):
         s = RegularizedFMSolver(100.0, 0.5)
-        self.assertAlmostEqual(float(s.lam), 100.0, places=3)
+        self.assertAlmostEqual(float(s.lam.detach()), 100.0, places=3)
         self.assertAlmostEqual(float(s.gamma), 0.5, places=6)
         with torch.no_grad():
             s.gamma_logit.fill_(50.0)
@@ -130,6 +130,39 @@ class TestMaps(unittest.TestCase):
         C_yx = p2p_to_fmap(inv, (evecs_x * mass_x[:, None]).T, evecs_y)
         np.testing.assert_allclose(C_yx.numpy(), np.eye(15), atol=1e-4)
         self.assertTrue(torch.equal(fmap_to_p2p(C_yx, evecs_x, evecs_y), inv))
+
+    def test_feature_embedding_keeps_feature_distances(self):
+        from fmatch_cli.maps import feature_embedding
+
+        g = torch.Generator().manual_seed(0)
+        F_a, F_b = torch.randn(60, 16, generator=g, dtype=torch.float64), torch.randn(50, 16, generator=g, dtype=torch.float64)
+        E_a, E_b = feature_embedding(F_a, F_b, dims=16, weight=3.0)
+        self.assertEqual((tuple(E_a.shape), tuple(E_b.shape)), ((60, 16), (50, 16)))
+        n_a, n_b = torch.nn.functional.normalize(F_a, dim=-1), torch.nn.functional.normalize(F_b, dim=-1)
+        np.testing.assert_allclose(torch.cdist(E_a, E_b).numpy(), 3.0 * torch.cdist(n_a, n_b).numpy(), atol=1e-9)
+        # fewer axes: the leading ones, and the same result every time
+        L_a, L_b = feature_embedding(F_a, F_b, dims=4, weight=3.0)
+        self.assertEqual(tuple(L_a.shape), (60, 4))
+        self.assertTrue(torch.equal(L_a, feature_embedding(F_a, F_b, dims=4, weight=3.0)[0]))
+        joint = torch.cat([L_a, L_b])
+        self.assertLess(float(joint.var(0).min()), float(torch.cat([E_a, E_b]).var(0).max()) + 1e-12)
+        np.testing.assert_allclose(joint.var(0).numpy(), torch.cat([E_a, E_b]).var(0).sort().values[-4:].numpy(),
+                                   rtol=1e-9)
+
+    def test_appended_coordinates_join_the_search(self):
+        evecs_x, mass_x, _, perm = _shape_pair(n=200, k=15)
+        evecs_x = evecs_x.float()
+        evecs_y = evecs_x[perm]
+        inv = torch.argsort(perm)
+        C_zero = torch.zeros(15, 15)  # no spectral information: the (large) coordinates decide
+        g = torch.Generator().manual_seed(1)
+        emb_x = 1e3 * torch.randn(200, 3, generator=g)
+        self.assertTrue(torch.equal(fmap_to_p2p(C_zero, evecs_x, evecs_y, emb_a=emb_x, emb_b=emb_x[perm]), inv))
+        # equal coordinates on every vertex change nothing
+        const_x, const_y = torch.ones(200, 2), torch.ones(200, 2)
+        C = torch.eye(15)
+        self.assertTrue(torch.equal(fmap_to_p2p(C, evecs_x, evecs_y, emb_a=const_x, emb_b=const_y),
+                                    fmap_to_p2p(C, evecs_x, evecs_y)))
 
 
 if __name__ == "__main__":

@@ -181,8 +181,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
             rate = (step - t0[0][1]) / max(now - t0[0][0], 1e-9)
             if "val_error" in st:
                 click.echo(f"step {step}: validation error x100 {st['val_error']:.2f}", err=True)
-            info = (f"loss {st['loss']:.2f} (bij {st['bij']:.2f} orth {st['orth']:.2f} "
-                    f"couple {st['couple']:.2f} contrast {st['contrast']:.2f}) "
+            terms = " ".join(f"{t} {st[t]:.2f}" for t in ("bij", "orth", "couple", "contrast", "dirichlet") if t in st)
+            info = (f"loss {st['loss']:.2f} ({terms}) "
                     f"lambda {st['lambda_']:.1f} gamma {st['gamma']:.3f} {rate:.2f} step/s")
             bar.update(task, completed=step, info=info)
             if not con.is_terminal and not quiet and (step % 50 == 0 or step == steps):
@@ -216,6 +216,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--refine", default=40, show_default=True, type=click.IntRange(0),
               help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
                    "(0: the plain feature nearest neighbours).")
+@click.option("--feature-weight", default=6.0, show_default=True, type=click.FloatRange(0),
+              help="Weight of the network features (32 principal axes) joined to the spectral embedding "
+                   "in the refinement's searches (0: plain ZoomOut).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
@@ -229,7 +232,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -246,7 +249,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, both, fmap, partia
     torch.set_num_threads(1)
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
-                  refine=refine)
+                  refine=refine, feature_weight=feature_weight)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

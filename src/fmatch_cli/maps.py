@@ -39,17 +39,36 @@ def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) 
     return out
 
 
+def feature_embedding(F_a: torch.Tensor, F_b: torch.Tensor, dims: int = 32, weight: float = 6.0):
+    """Both shapes' L2-normalised features (n_a, c), (n_b, c) projected on their joint `dims`
+    leading principal axes and scaled by `weight`: (n_a, d), (n_b, d) coordinates that a
+    refinement appends to the spectral embedding. Distances are those of the normalised
+    features (times weight) when dims >= c; deterministic (eigh of the c x c covariance)."""
+    F_a = torch.nn.functional.normalize(F_a, dim=-1)
+    F_b = torch.nn.functional.normalize(F_b, dim=-1)
+    mu = (F_a.sum(0) + F_b.sum(0)) / (F_a.shape[0] + F_b.shape[0])
+    F_a, F_b = F_a - mu, F_b - mu
+    _, V = torch.linalg.eigh(F_a.T @ F_a + F_b.T @ F_b)          # ascending eigenvalues
+    V = V[:, -min(dims, V.shape[1]):] * weight
+    return F_a @ V, F_b @ V
+
+
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
-                max_targets: int = 20000, nbrs: torch.Tensor | None = None) -> torch.Tensor:
+                max_targets: int = 20000, nbrs: torch.Tensor | None = None,
+                emb_a: torch.Tensor | None = None, emb_b: torch.Tensor | None = None) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
     spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a].
 
+    emb_a (n_a, d), emb_b (n_b, d): optional per-vertex coordinates appended to both
+    embeddings (a joint spectral and feature search).
     For B larger than max_targets (with faces_b given), the search runs over a random subset
     of B and each match then descends greedily over B's edges to a local nearest vertex
     (nbrs: B's `neighbours` table, when the caller has it already).
     """
     k = C_ba.shape[0]
     query, base = evecs_a[:, :k] @ C_ba, evecs_b[:, :k]
+    if emb_a is not None:
+        query, base = torch.cat([query, emb_a], 1), torch.cat([base, emb_b], 1)
     n_b = base.shape[0]
     if faces_b is None or n_b <= max_targets:
         return nn_query(query, base)
@@ -114,16 +133,16 @@ def laplacian_fmap(desc_a, desc_b, evals_a, evals_b, evecs_trans_a, evecs_trans_
 
 
 def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5,
-            faces_b=None, max_targets: int = 20000):
+            faces_b=None, max_targets: int = 20000, emb_a=None, emb_b=None):
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
-    faces_b, max_targets: as fmap_to_p2p, for a large B."""
+    faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search)."""
     k = C_ba.shape[0]
     nbrs = neighbours(faces_b, evecs_b.shape[0]) if faces_b is not None and evecs_b.shape[0] > max_targets else None
-    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs)
+    p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     while k < k_final:
         k = min(k + step, k_final)
         C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k], evecs_b[:, :k])
-        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs)
+        p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     return p2p, C_ba
 
 

@@ -16,12 +16,13 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import Sample, pair_loss, partial_diag, sample_shape
-from .maps import feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
+from .maps import feature_embedding, feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
 DEFAULT_TTA = 30  # with scope "last": see models/README.md
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions (step 80)
+DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches (32 principal axes)
 
 
 @dataclass
@@ -138,19 +139,22 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
 
 
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000,
-                refine: int = DEFAULT_REFINE):
+                refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT):
     """p2p_ab (cleaned vertices) and C_ba (k, k) from network features: each vertex of A goes
     to the vertex of B with the most similar feature (cosine), then ZoomOut refines the map from
-    its first `refine` eigenfunctions to all k (0: no refinement). Chunked, no n x n matrix;
-    on a B larger than max_targets the feature search runs over a random subset of B, and the
-    refinement's searches descend over B's edges to full resolution."""
+    its first `refine` eigenfunctions to all k (0: no refinement), each of its searches in the
+    spectral embedding joined by the features' 32 principal coordinates times feature_weight
+    (0: plain ZoomOut). Chunked, no n x n matrix; on a B larger than max_targets the feature
+    search runs over a random subset of B, and the refinement's searches descend over B's
+    edges to full resolution."""
     if faces_b is not None and ops_b.n > max_targets:
         targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
         p2p_ab = targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
     else:
         p2p_ab = feature_p2p(F_a, F_b)
     if refine:
-        return refine_zoomout(p2p_ab, ops_a, ops_b, refine, faces_b=faces_b, max_targets=max_targets)
+        emb = feature_embedding(F_a, F_b, weight=feature_weight) if feature_weight > 0 else (None, None)
+        return refine_zoomout(p2p_ab, ops_a, ops_b, refine, faces_b=faces_b, max_targets=max_targets, emb=emb)
     return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs)
 
 
@@ -159,9 +163,9 @@ class Matcher:
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
-                 refine: int = DEFAULT_REFINE):
+                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
-        self.tta_scope, self.refine = tta_scope, refine
+        self.tta_scope, self.refine, self.feature_weight = tta_scope, refine, feature_weight
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
@@ -194,9 +198,10 @@ class Matcher:
                                                 scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
-                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, refine=self.refine)
-                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, refine=self.refine)[0] if both else None
-            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, refine=self.refine, **model.learned())
+                opts = dict(refine=self.refine, feature_weight=self.feature_weight)
+                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, **opts)
+                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0] if both else None
+            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **opts, **model.learned())
             t["map"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
@@ -220,13 +225,14 @@ class Matcher:
 
 
 def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 80, faces_b=None,
-                   max_targets: int = 20000):
+                   max_targets: int = 20000, emb=(None, None)):
     """ZoomOut refinement of a point map: C_ba on the first k_start eigenfunctions of the map,
-    grown to the full basis in steps of `step`. Returns (p2p_ab, C_ba)."""
+    grown to the full basis in steps of `step`; emb = (emb_a, emb_b) extra coordinates of
+    every search (feature_embedding). Returns (p2p_ab, C_ba)."""
     k_start = min(k_start, ops_a.evecs.shape[1])
     C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k_start], ops_b.evecs[:, :k_start])
     return zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, ops_a.evecs.shape[1], step=step,
-                   faces_b=faces_b, max_targets=max_targets)
+                   faces_b=faces_b, max_targets=max_targets, emb_a=emb[0], emb_b=emb[1])
 
 
 def mesh_area(mesh) -> float:
