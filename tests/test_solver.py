@@ -92,7 +92,7 @@ class TestSolver(unittest.TestCase):
     def test_parametrisation_bounds(self):
         s = RegularizedFMSolver(100.0, 0.5)
         self.assertAlmostEqual(float(s.lam.detach()), 100.0, places=3)
-        self.assertAlmostEqual(float(s.gamma), 0.5, places=6)
+        self.assertAlmostEqual(float(s.gamma.detach()), 0.5, places=6)
         with torch.no_grad():
             s.gamma_logit.fill_(50.0)
             s.log_lambda.fill_(-50.0)

@@ -47,7 +47,7 @@ def feature_embedding(F_a: torch.Tensor, F_b: torch.Tensor, dims: int = 32, weig
     F_a = torch.nn.functional.normalize(F_a, dim=-1)
     F_b = torch.nn.functional.normalize(F_b, dim=-1)
     mu = (F_a.sum(0) + F_b.sum(0)) / (F_a.shape[0] + F_b.shape[0])
-    F_a, F_b = F_a - mu, F_b - mu
+    F_a.sub_(mu), F_b.sub_(mu)                                   # in place: normalize made copies
     _, V = torch.linalg.eigh(F_a.T @ F_a + F_b.T @ F_b)          # ascending eigenvalues
     V = V[:, -min(dims, V.shape[1]):] * weight
     return F_a @ V, F_b @ V
