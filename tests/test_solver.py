@@ -91,13 +91,13 @@ class TestSolver(unittest.TestCase):
 
     def test_parametrisation_bounds(self):
         s = RegularizedFMSolver(100.0, 0.5)
-        self.assertAlmostEqual(float(s.lam.detach()), 100.0, places=3)
-        self.assertAlmostEqual(float(s.gamma.detach()), 0.5, places=6)
         with torch.no_grad():
+            self.assertAlmostEqual(float(s.lam), 100.0, places=3)
+            self.assertAlmostEqual(float(s.gamma), 0.5, places=6)
             s.gamma_logit.fill_(50.0)
             s.log_lambda.fill_(-50.0)
-        self.assertLessEqual(float(s.gamma), 1.0)
-        self.assertGreater(float(s.lam), 0.0)
+            self.assertLessEqual(float(s.gamma), 1.0)
+            self.assertGreater(float(s.lam), 0.0)
 
     def test_safe_pow_and_mask(self):
         x = torch.tensor([0.0, 0.25, 1.0])
