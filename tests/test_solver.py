@@ -38,7 +38,7 @@ class TestSolver(unittest.TestCase):
         solver = RegularizedFMSolver().double()
         C = solver(A_x, A_y, evals, evals, lam=torch.tensor(0.0, dtype=torch.float64))
         C_pi = (evecs_y * mass_y[:, None]).T @ evecs_x[perm]
-        self.assertLess(float((C - C_pi).abs().max()), 1e-8)
+        self.assertLess(float((C - C_pi).abs().max().detach()), 1e-8)
         np.testing.assert_allclose(C.detach().numpy(), np.eye(k), atol=1e-8)  # same basis up to the permutation
 
     def test_custom_backward_matches_autograd(self):
