@@ -53,6 +53,30 @@ class TestLosses(unittest.TestCase):
         full = sample_shape(self.ops, 10 ** 6)
         self.assertEqual(full.idx.numel(), self.ops.n)
 
+    def test_leverage_sample_is_well_conditioned_where_areas_vary(self):
+        """Half the sphere stretched 30x along x (vertex areas vary ~40-fold): the weighted Gram
+        of a leverage sample stays well conditioned, a uniform one with mass weights does not
+        (measured: 7-23 against 89-94)."""
+        m = trimesh.creation.icosphere(subdivisions=4)
+        v = m.vertices.copy()
+        v[:, 0] = np.where(v[:, 0] > 0, 30 * v[:, 0], v[:, 0])
+        o = ShapeOps.from_shape(compute_spectral(validate("stretched", v, m.faces), 60))
+        g = torch.Generator().manual_seed(0)
+
+        def cond(idx, w):
+            ev = o.evecs[idx].double()
+            e = torch.linalg.eigvalsh(ev.T @ (w[:, None].double() * ev))
+            return float(e[-1] / e[0])
+
+        for _ in range(3):
+            smp = sample_shape(o, 300, g)
+            self.assertEqual(int(torch.unique(smp.idx).numel()), 300)
+            p = torch.exp(-smp.bias)                       # the draw probabilities
+            self.assertTrue(bool(torch.isfinite(smp.bias).all()))
+            uni = torch.randperm(o.n, generator=g)[:300]
+            self.assertLess(cond(smp.idx, o.mass[smp.idx] / p), min(40.0, 0.5 * cond(uni, o.mass[uni])))
+            np.testing.assert_allclose((smp.pinv @ smp.evecs).numpy(), np.eye(60), atol=1e-3)
+
     def test_sampled_loss_close_to_dense(self):
         torch.manual_seed(0)
         o = self.ops

@@ -5,9 +5,15 @@ point map whose row i is a distribution over vertices of X for vertex i of Y, an
 functional map is C^Pi_xy = Phi_y^+ Pi_yx Phi_x.
 
 Sampled estimate (training and TTA): the soft maps are formed on s random vertices of
-each shape. Phi^+ on a sample S is the mass-weighted least-squares pseudo-inverse
-P_S = (Phi_S^T M_S Phi_S)^-1 Phi_S^T M_S (k, s), so that P_S Phi_S = I exactly: an
-ideal (one-hot) soft map still gives C^Pi = I and C^Pi = C for the true map.
+each shape, drawn with probability p_i proportional to their leverage m_i |Phi[i]|^2 (the
+rows a least-squares fit in the basis depends on most). Phi^+ on a sample S is the weighted
+least-squares pseudo-inverse P_S = (Phi_S^T W_S Phi_S)^-1 Phi_S^T W_S (k, s), W = M / p,
+so that P_S Phi_S = I exactly: an ideal (one-hot) soft map still gives C^Pi = I and
+C^Pi = C for the true map. A softmax over sampled columns adds -log p_j to their logits,
+so that each sample stands for the 1 / p_j vertices it represents, as in the dense softmax.
+Measured (800 of ~5k vertices, k=200): the condition number of Phi_S^T W_S Phi_S is 9-33 on
+FAUST_r and SMAL_r shapes; uniform sampling with W = M gave 60-1700 on FAUST_r and up to
+1e8 on SMAL_r, whose triangle areas vary 13000-fold (fine-tuning on SMAL_r diverged).
 Measured trade-off: with the columns sampled too, the contrastive term reads low (~40% on
 locally discriminative features, as neighbours drop out of the softmax). Sampling rows
 only, with softmaxes over all columns, is closer to the dense value but cost 1.4x per step
@@ -41,10 +47,11 @@ def orthogonality(C_xy, C_yx, diag_x=None, diag_y=None):
     return frob2(C_xy.T @ C_xy - Dx) + frob2(C_yx.T @ C_yx - Dy)
 
 
-def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU) -> torch.Tensor:
-    """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau) of L2-normalised features: each
-    vertex of A over vertices of B."""
-    return torch.softmax(normalize(F_a) @ normalize(F_b).T / tau, dim=1)
+def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU, bias_b: torch.Tensor | None = None) -> torch.Tensor:
+    """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau + bias_b) of L2-normalised features:
+    each vertex of A over vertices of B (bias_b (n_b,): a sample's log importance weights)."""
+    logits = normalize(F_a) @ normalize(F_b).T / tau
+    return torch.softmax(logits if bias_b is None else logits + bias_b, dim=1)
 
 
 def normalize(F: torch.Tensor) -> torch.Tensor:
@@ -78,27 +85,33 @@ def partial_diag(k: int, area_ratio: float) -> torch.Tensor:
 
 @dataclass
 class Sample:
-    """A vertex sample of one shape: idx (s,), evecs (s, k) = Phi[idx], pinv (k, s) = P_S."""
+    """A vertex sample of one shape: idx (s,), evecs (s, k) = Phi[idx], pinv (k, s) = P_S,
+    bias (s,) = -log p of each sampled vertex (None: all vertices, no weights)."""
 
     idx: torch.Tensor
     evecs: torch.Tensor
     pinv: torch.Tensor
+    bias: torch.Tensor | None = None
 
 
 def sample_shape(ops, s: int, generator=None) -> Sample:
-    """s random vertices (all when s >= n) and the least-squares pseudo-inverse on them."""
+    """s vertices drawn by leverage (all when s >= n) and the weighted least-squares
+    pseudo-inverse on them (module docstring)."""
     n = ops.n
     if s >= n:
         idx = torch.arange(n, device=ops.mass.device)
         return Sample(idx, ops.evecs, ops.evecs_trans)
-    idx = torch.randperm(n, generator=generator)[:s].to(ops.mass.device)
+    lev = ops.mass * (ops.evecs * ops.evecs).sum(1)                    # (n,) leverage scores
+    p = (lev / lev.sum()).clamp_min(1e-12)
+    idx = torch.multinomial(p.cpu(), s, replacement=False, generator=generator).to(ops.mass.device)
     ev = ops.evecs[idx]
-    w = ops.mass[idx] * (ops.mass.sum() / ops.mass[idx].sum())
+    w = ops.mass[idx] / p[idx]
+    w = w / w.mean()
     G = ev.T @ (w[:, None] * ev)
     k = G.shape[0]
     G = G + 1e-6 * torch.eye(k, dtype=G.dtype, device=G.device) * G.diagonal().mean()
     pinv = torch.linalg.solve(G, (w[:, None] * ev).T)
-    return Sample(idx, ev, pinv)
+    return Sample(idx, ev, pinv, -torch.log(p[idx]))
 
 
 def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, tau=TAU,
@@ -112,12 +125,12 @@ def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, 
     """
     w = dict(DEFAULT_WEIGHTS, **(weights or {}))
     fx, fy = F_x[smp_x.idx], F_y[smp_y.idx]
-    Pi_yx = soft_map(fy, fx, tau)
-    Pi_xy = soft_map(fx, fy, tau)
+    Pi_yx = soft_map(fy, fx, tau, smp_x.bias)
+    Pi_xy = soft_map(fx, fy, tau, smp_y.bias)
     Cpi_xy = smp_y.pinv @ (Pi_yx @ smp_x.evecs)
     Cpi_yx = smp_x.pinv @ (Pi_xy @ smp_y.evecs)
-    Cpi_xx = smp_x.pinv @ (soft_map(fx, fx, tau) @ smp_x.evecs)
-    Cpi_yy = smp_y.pinv @ (soft_map(fy, fy, tau) @ smp_y.evecs)
+    Cpi_xx = smp_x.pinv @ (soft_map(fx, fx, tau, smp_x.bias) @ smp_x.evecs)
+    Cpi_yy = smp_y.pinv @ (soft_map(fy, fy, tau, smp_y.bias) @ smp_y.evecs)
     terms = {}
     if partial_y is None:
         terms["bij"] = bijectivity(C_xy, C_yx)
@@ -129,7 +142,7 @@ def pair_loss(F_x, F_y, C_xy, C_yx, smp_x: Sample, smp_y: Sample, weights=None, 
     terms["couple"] = coupling(C_xy, C_yx, Cpi_xy, Cpi_yx)
     terms["contrast"] = contrastive(Cpi_xx, Cpi_yy)
     if w.get("dirichlet", 0) and ops_x is not None and ops_y is not None:
-        terms["dirichlet"] = dirichlet(soft_map(F_y, fx, tau), ops_x.xyz[smp_x.idx], ops_y.stiffness)
+        terms["dirichlet"] = dirichlet(soft_map(F_y, fx, tau, smp_x.bias), ops_x.xyz[smp_x.idx], ops_y.stiffness)
     total = sum(w[name] * val for name, val in terms.items())
     return total, terms
 

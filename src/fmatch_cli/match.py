@@ -6,6 +6,7 @@ Direction: `match(A, B)` returns p2p_ab, one vertex of B for each original verte
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ import torch
 
 from .checkpoint import load_model
 from .errors import FmatchError
-from .losses import Sample, pair_loss, partial_diag, sample_shape
+from .losses import pair_loss, partial_diag, sample_shape
 from .maps import feature_embedding, feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
@@ -126,7 +127,7 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
     gen = torch.Generator().manual_seed(seed)
     W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
     # pair_loss indexes features by the sample; here they are already the sampled rows
-    local = lambda smp: Sample(torch.arange(smp.idx.numel(), device=smp.idx.device), smp.evecs, smp.pinv)
+    local = lambda smp: dataclasses.replace(smp, idx=torch.arange(smp.idx.numel(), device=smp.idx.device))
     for _ in range(steps):
         A_a, A_b = (P @ W.T + one[:, None] * bias[None, :] for P, one in proj)  # (k, c)
         C_ab, C_ba = tuned.fmaps_from_coefs(A_a, A_b, ops_a, ops_b)
