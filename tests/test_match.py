@@ -180,7 +180,7 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 0.52, median 0 (exact); a random map scores ~50
+        # measured with the shipped model: mean 0.34, median 0 (75% exact); a random map scores ~50
         self.assertLess(err.mean() * 100, 1.5)
         self.assertLess(np.median(err) * 100, 0.5)
 
@@ -210,7 +210,7 @@ class TestShippedModel(unittest.TestCase):
         self.assertTrue(torch.equal(plain, feature_p2p(F_a, F_b)))
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
-        # measured: plain 1.57, plain ZoomOut 1.55, refined 0.52, subset of 1500 of 3012 targets 0.68
+        # measured: plain 1.01, plain ZoomOut 1.32, refined 0.34, subset of 1500 of 3012 targets 0.49
         self.assertLess(err(refined), 0.7 * err(plain))
         self.assertLess(err(zoomout), err(plain) + 0.5)
         self.assertLess(err(subset), err(refined) + 0.5)
