@@ -184,6 +184,18 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(err.mean() * 100, 1.5)
         self.assertLess(np.median(err) * 100, 0.5)
 
+    def test_both_shipped_models_load_by_name(self):
+        from fmatch_cli.checkpoint import load_model
+
+        for name in ("faust", "smal"):
+            if not os.path.exists(os.path.join(SHIPPED_DIR, SHIPPED[name])):
+                continue
+            model, cfg = load_model(name)
+            self.assertEqual(cfg["k"], 200)
+            self.assertEqual(cfg["model"]["input_type"], "wks")
+            learned = model.learned()
+            self.assertTrue(0 < learned["gamma"] <= 1 and learned["lambda_"] > 0)
+
     def test_refinement_and_the_large_mesh_path(self):
         """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
         good feature map, plain ZoomOut keeps it about as good (these two meshes share their
