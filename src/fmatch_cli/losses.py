@@ -101,8 +101,7 @@ def sample_shape(ops, s: int, generator=None) -> Sample:
     if s >= n:
         idx = torch.arange(n, device=ops.mass.device)
         return Sample(idx, ops.evecs, ops.evecs_trans)
-    lev = ops.mass * (ops.evecs * ops.evecs).sum(1)                    # (n,) leverage scores
-    p = (lev / lev.sum()).clamp_min(1e-12)
+    p = (ops.leverage / ops.leverage.sum()).clamp_min(1e-12)          # (n,) draw probabilities
     idx = torch.multinomial(p.cpu(), s, replacement=False, generator=generator).to(ops.mass.device)
     ev = ops.evecs[idx]
     w = ops.mass[idx] / p[idx]

@@ -29,7 +29,8 @@ class ShapeOps:
     """Torch views of the per-shape operators the network, solver and losses use.
 
     mass (n,), evals (k,), evecs (n, k), evecs_trans (k, n), grad_x / grad_y (n, n)
-    sparse, wks (n, 128), xyz (n, 3) unit-area coordinates, stiffness (n, n) sparse.
+    sparse, wks (n, 128), xyz (n, 3) unit-area coordinates, stiffness (n, n) sparse,
+    leverage (n,) = m_i |Phi_i|^2, the sampled losses' draw weights (computed once here).
     """
 
     mass: torch.Tensor
@@ -44,11 +45,14 @@ class ShapeOps:
     k_diff: int = 128
     evecs_diff: torch.Tensor | None = None        # (n, k_diff) contiguous, for diffusion
     evecs_trans_diff: torch.Tensor | None = None  # (k_diff, n)
+    leverage: torch.Tensor | None = None
 
     def __post_init__(self):
         kd = min(self.k_diff, self.evecs.shape[1])
         self.evecs_diff = self.evecs[:, :kd].contiguous()
         self.evecs_trans_diff = self.evecs_trans[:kd].contiguous()
+        if self.leverage is None:
+            self.leverage = self.mass * (self.evecs * self.evecs).sum(1)
 
     @property
     def n(self) -> int:
