@@ -53,6 +53,20 @@ def feature_embedding(F_a: torch.Tensor, F_b: torch.Tensor, dims: int = 32, weig
     return F_a @ V, F_b @ V
 
 
+def searches_subset(n_b: int, faces_b, max_targets: int) -> bool:
+    """Whether searches into B run over a subset and descend over B's faces: B is larger than
+    max_targets and has faces."""
+    return faces_b is not None and n_b > max_targets
+
+
+def target_subset(n_b: int, faces_b, max_targets: int) -> torch.Tensor | None:
+    """The fixed random subset (max_targets,) of B's vertices that such searches start from;
+    None: search all of B."""
+    if not searches_subset(n_b, faces_b, max_targets):
+        return None
+    return torch.randperm(n_b, generator=torch.Generator().manual_seed(0))[:max_targets]
+
+
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
                 max_targets: int = 20000, nbrs: torch.Tensor | None = None,
                 emb_a: torch.Tensor | None = None, emb_b: torch.Tensor | None = None) -> torch.Tensor:
@@ -70,9 +84,10 @@ def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor
     if emb_a is not None:
         query, base = torch.cat([query, emb_a], 1), torch.cat([base, emb_b], 1)
     n_b = base.shape[0]
-    if faces_b is None or n_b <= max_targets:
+    sub = target_subset(n_b, faces_b, max_targets)
+    if sub is None:
         return nn_query(query, base)
-    sub = torch.randperm(n_b, generator=torch.Generator().manual_seed(0))[:max_targets].to(base.device)
+    sub = sub.to(base.device)
     start = sub[nn_query(query, base[sub])]
     if nbrs is None:
         nbrs = neighbours(faces_b, n_b)
@@ -137,7 +152,8 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
     faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search)."""
     k = C_ba.shape[0]
-    nbrs = neighbours(faces_b, evecs_b.shape[0]) if faces_b is not None and evecs_b.shape[0] > max_targets else None
+    n_b = evecs_b.shape[0]
+    nbrs = neighbours(faces_b, n_b) if searches_subset(n_b, faces_b, max_targets) else None
     p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     while k < k_final:
         k = min(k + step, k_final)

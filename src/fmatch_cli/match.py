@@ -17,7 +17,8 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import feature_embedding, feature_p2p, laplacian_fmap, p2p_to_fmap, to_original, zoomout
+from .maps import (feature_embedding, feature_p2p, laplacian_fmap, p2p_to_fmap, target_subset, to_original,
+                   zoomout)
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -148,8 +149,8 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     (0: plain ZoomOut). Chunked, no n x n matrix; on a B larger than max_targets the feature
     search runs over a random subset of B, and the refinement's searches descend over B's
     edges to full resolution."""
-    if faces_b is not None and ops_b.n > max_targets:
-        targets = torch.randperm(ops_b.n, generator=torch.Generator().manual_seed(0))[:max_targets]
+    targets = target_subset(ops_b.n, faces_b, max_targets)
+    if targets is not None:
         p2p_ab = targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
     else:
         p2p_ab = feature_p2p(F_a, F_b)
