@@ -180,7 +180,7 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 0.34, median 0 (75% exact); a random map scores ~50
+        # measured with the shipped model: mean 0.22, median 0 (81% exact); a random map scores ~50
         self.assertLess(err.mean() * 100, 1.5)
         self.assertLess(np.median(err) * 100, 0.5)
 
@@ -198,9 +198,10 @@ class TestShippedModel(unittest.TestCase):
 
     def test_refinement_and_the_large_mesh_path(self):
         """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
-        good feature map, plain ZoomOut keeps it about as good (these two meshes share their
-        connectivity, which favours the plain map); the subset search for a large B (forced by
-        max_targets < n) stays close to the full search."""
+        good feature map, refining both directions together improves on one way, plain ZoomOut
+        keeps it about as good (these two meshes share their connectivity, which favours the plain
+        map); the subset search for large shapes (forced by max_targets < n) stays close to the
+        full search."""
         from fmatch_cli.checkpoint import load_model
         from fmatch_cli.maps import feature_p2p
         from fmatch_cli.match import network_p2p
@@ -215,21 +216,26 @@ class TestShippedModel(unittest.TestCase):
         err = lambda p: geodesic_errors(sb.vertices, sb.faces, p.numpy(), ident, ident).mean() * 100
         with torch.no_grad():
             F_a, F_b = model.features(oa), model.features(ob)
-            plain, C_plain = network_p2p(F_a, F_b, oa, ob, sb.faces, refine=0)
-            refined, C = network_p2p(F_a, F_b, oa, ob, sb.faces)
-            zoomout, _ = network_p2p(F_a, F_b, oa, ob, sb.faces, feature_weight=0)
-            subset, _ = network_p2p(F_a, F_b, oa, ob, sb.faces, max_targets=1500)
+            faces = dict(faces_a=sa.faces)
+            plain, C_plain, none = network_p2p(F_a, F_b, oa, ob, sb.faces, refine=0, **faces)
+            one_way, _, none2 = network_p2p(F_a, F_b, oa, ob, sb.faces, bijective=False, **faces)
+            refined, C, refined_ba = network_p2p(F_a, F_b, oa, ob, sb.faces, **faces)
+            zoomout = network_p2p(F_a, F_b, oa, ob, sb.faces, feature_weight=0, **faces)[0]
+            subset, _, subset_ba = network_p2p(F_a, F_b, oa, ob, sb.faces, max_targets=1500, **faces)
+        self.assertIsNone(none)
+        self.assertIsNone(none2)
         self.assertTrue(torch.equal(plain, feature_p2p(F_a, F_b)))
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
-        # measured: plain 1.01, plain ZoomOut 1.32, refined 0.34, subset of 1500 of 3012 targets 0.49
-        self.assertLess(err(refined), 0.7 * err(plain))
+        self.assertEqual(tuple(refined_ba.shape), (ob.n,))
+        # measured: plain 1.01, plain ZoomOut 0.71, one way 0.34, both ways 0.21 (B -> A 0.12),
+        # both ways over a subset of 1500 of 3012 vertices 0.36 (0.22)
+        self.assertLess(err(one_way), 0.7 * err(plain))
+        self.assertLess(err(refined), 0.9 * err(one_way))
+        self.assertLess(err(refined_ba), 0.7 * err(plain))
         self.assertLess(err(zoomout), err(plain) + 0.5)
         self.assertLess(err(subset), err(refined) + 0.5)
-
-
-if __name__ == "__main__":
-    unittest.main()
+        self.assertLess(err(subset_ba), err(refined_ba) + 0.5)
 
 
 class TestBatchInternalError(unittest.TestCase):

@@ -219,6 +219,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--feature-weight", default=6.0, show_default=True, type=click.FloatRange(0),
               help="Weight of the network features (32 principal axes) joined to the spectral embedding "
                    "in the refinement's searches (0: plain ZoomOut).")
+@click.option("--one-way", is_flag=True,
+              help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
+                   "except for a partial A).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
@@ -232,7 +235,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -249,7 +252,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, bo
     torch.set_num_threads(1)
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
-                  refine=refine, feature_weight=feature_weight)
+                  refine=refine, feature_weight=feature_weight, bijective=not one_way)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

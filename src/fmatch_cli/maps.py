@@ -28,6 +28,28 @@ def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int | None = No
     return out
 
 
+def nn_query_both(points_a: torch.Tensor, points_b: torch.Tensor, chunk: int | None = None):
+    """Nearest neighbours both ways between point sets (n_a, d) and (n_b, d) in one pass over
+    their distances: (p2p_ab (n_a,), the nearest b of each a; p2p_ba (n_b,), the nearest a of
+    each b). Chunked over A; |a - b|^2 as one product of the augmented rows [a, |a|^2, 1] and
+    [-2b, 1, |b|^2]."""
+    one_a, one_b = points_a.new_ones(points_a.shape[0], 1), points_b.new_ones(points_b.shape[0], 1)
+    aug_a = torch.cat([points_a, (points_a * points_a).sum(1, keepdim=True), one_a], 1)
+    aug_b_t = torch.cat([-2 * points_b, one_b, (points_b * points_b).sum(1, keepdim=True)], 1).T.contiguous()
+    p2p_ab = torch.empty(points_a.shape[0], dtype=torch.long, device=points_a.device)
+    best = torch.full((points_b.shape[0],), float("inf"), dtype=points_a.dtype, device=points_a.device)
+    p2p_ba = torch.zeros(points_b.shape[0], dtype=torch.long, device=points_a.device)
+    chunk = chunk or _chunk(points_b.shape[0])
+    for s in range(0, points_a.shape[0], chunk):
+        D = aug_a[s:s + chunk] @ aug_b_t
+        p2p_ab[s:s + chunk] = D.argmin(1)
+        v, i = D.min(0)
+        closer = v < best
+        best = torch.where(closer, v, best)
+        p2p_ba = torch.where(closer, i + s, p2p_ba)
+    return p2p_ab, p2p_ba
+
+
 def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
     """p2p_ab by maximum cosine similarity of features."""
     F_a = torch.nn.functional.normalize(F_a, dim=-1)
@@ -79,10 +101,23 @@ def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor
     of B and each match then descends greedily over B's edges to a local nearest vertex
     (nbrs: B's `neighbours` table, when the caller has it already).
     """
+    query, base = spectral_points(C_ba, evecs_a, evecs_b, emb_a, emb_b)
+    return search(query, base, faces_b, max_targets, nbrs)
+
+
+def spectral_points(C_ba, evecs_a, evecs_b, emb_a=None, emb_b=None):
+    """The points whose nearest neighbours give the maps of C_ba (k, k): Phi_a C_ba (n_a, k)
+    and Phi_b (n_b, k), each joined by its emb (n, d) when given."""
     k = C_ba.shape[0]
     query, base = evecs_a[:, :k] @ C_ba, evecs_b[:, :k]
     if emb_a is not None:
         query, base = torch.cat([query, emb_a], 1), torch.cat([base, emb_b], 1)
+    return query, base
+
+
+def search(query, base, faces_b=None, max_targets: int = 20000, nbrs=None) -> torch.Tensor:
+    """Nearest row of base (n_b, d) for each row of query; for a base larger than max_targets
+    (with faces_b), over a fixed random subset, then a greedy descent over B's edges."""
     n_b = base.shape[0]
     sub = target_subset(n_b, faces_b, max_targets)
     if sub is None:
@@ -160,6 +195,34 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
         C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k], evecs_b[:, :k])
         p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     return p2p, C_ba
+
+
+def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b, k_start: int, k_final: int,
+                 step: int = 80, faces_a=None, faces_b=None, max_targets: int = 20000, emb_a=None, emb_b=None):
+    """Bidirectional ZoomOut from both point maps. At each size k (k_start, k_start + step, ...,
+    k_final) the maps' functional maps, C_ba from p2p_ab and C_ab from p2p_ba, are averaged to
+    C_ba = (C_ba + C_ab^T) / 2 (on an isometry both are orthogonal and C_ab = C_ba^T), and the
+    two point maps are the nearest neighbours both ways between Phi_a C_ba and Phi_b (joined by
+    emb_a, emb_b): one pass over their distances (nn_query_both), or, where a shape is larger
+    than max_targets (faces given), a subset search with descent over its edges each way.
+    Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
+    n_a, n_b = evecs_a.shape[0], evecs_b.shape[0]
+    large_a, large_b = searches_subset(n_a, faces_a, max_targets), searches_subset(n_b, faces_b, max_targets)
+    nbrs_a = neighbours(faces_a, n_a) if large_a else None
+    nbrs_b = neighbours(faces_b, n_b) if large_b else None
+    k = min(k_start, k_final)
+    while True:
+        C_ba = 0.5 * (p2p_to_fmap(p2p_ab, evecs_trans_a[:k], evecs_b[:, :k])
+                      + p2p_to_fmap(p2p_ba, evecs_trans_b[:k], evecs_a[:, :k]).T)
+        points_a, points_b = spectral_points(C_ba, evecs_a, evecs_b, emb_a, emb_b)
+        if large_a or large_b:
+            p2p_ab = search(points_a, points_b, faces_b, max_targets, nbrs_b)
+            p2p_ba = search(points_b, points_a, faces_a, max_targets, nbrs_a)
+        else:
+            p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
+        if k >= k_final:
+            return p2p_ab, p2p_ba, C_ba
+        k = min(k + step, k_final)
 
 
 def to_original(p2p_clean: np.ndarray, mesh_a, mesh_b) -> np.ndarray:

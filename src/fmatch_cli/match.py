@@ -17,13 +17,14 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import (feature_embedding, feature_p2p, laplacian_fmap, p2p_to_fmap, target_subset, to_original,
-                   zoomout)
+from .maps import (feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap, searches_subset,
+                   target_subset, to_original, zoomout, zoomout_both)
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
 DEFAULT_TTA = 30  # with scope "last": see models/README.md
-DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions (step 80)
+DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
+REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
 DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches (32 principal axes)
 
 
@@ -140,24 +141,51 @@ def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
         return tuned.eval(), (net.last(hid[0]), net.last(hid[1]))
 
 
+def _feature_map(F_a, F_b, faces_b, max_targets: int):
+    """p2p_ab by feature similarity, over a fixed random subset of a B larger than max_targets."""
+    targets = target_subset(F_b.shape[0], faces_b, max_targets)
+    if targets is None:
+        return feature_p2p(F_a, F_b)
+    return targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
+
+
+def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
+    """(p2p_ab, p2p_ba) by feature similarity; one pass over the similarities unless a shape is
+    larger than max_targets."""
+    if not (searches_subset(F_a.shape[0], faces_a, max_targets) or searches_subset(F_b.shape[0], faces_b, max_targets)):
+        normalize = torch.nn.functional.normalize
+        return nn_query_both(normalize(F_a, dim=-1), normalize(F_b, dim=-1))  # cosine as distance
+    return _feature_map(F_a, F_b, faces_b, max_targets), _feature_map(F_b, F_a, faces_a, max_targets)
+
+
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000,
-                refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT):
-    """p2p_ab (cleaned vertices) and C_ba (k, k) from network features: each vertex of A goes
-    to the vertex of B with the most similar feature (cosine), then ZoomOut refines the map from
-    its first `refine` eigenfunctions to all k (0: no refinement), each of its searches in the
-    spectral embedding joined by the features' 32 principal coordinates times feature_weight
-    (0: plain ZoomOut). Chunked, no n x n matrix; on a B larger than max_targets the feature
-    search runs over a random subset of B, and the refinement's searches descend over B's
-    edges to full resolution."""
-    targets = target_subset(ops_b.n, faces_b, max_targets)
-    if targets is not None:
-        p2p_ab = targets.to(F_b.device)[feature_p2p(F_a, F_b[targets])]
-    else:
-        p2p_ab = feature_p2p(F_a, F_b)
-    if refine:
-        emb = feature_embedding(F_a, F_b, weight=feature_weight) if feature_weight > 0 else (None, None)
-        return refine_zoomout(p2p_ab, ops_a, ops_b, refine, faces_b=faces_b, max_targets=max_targets, emb=emb)
-    return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs)
+                refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
+                bijective: bool = True, faces_a=None):
+    """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
+
+    Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
+    then refines the map from its first `refine` eigenfunctions to all k (0: no refinement),
+    each of its searches in the spectral embedding joined by the features' 32 principal
+    coordinates times feature_weight (0: plain ZoomOut). bijective: refine A -> B and B -> A
+    together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
+    else A -> B alone (p2p_ba None). Chunked, no n x n matrix; on a shape larger than
+    max_targets the searches into it start from a random subset and descend over its edges."""
+    if not refine:
+        p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
+        return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
+    emb_a, emb_b = feature_embedding(F_a, F_b, weight=feature_weight) if feature_weight > 0 else (None, None)
+    k = ops_a.evecs.shape[1]
+    if not bijective:
+        p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
+        C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:min(refine, k)], ops_b.evecs[:, :min(refine, k)])
+        p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=REFINE_STEP,
+                               faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
+        return p2p_ab, C_ba, None
+    p2p_ab, p2p_ba = _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
+    p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
+                                        ops_b.evecs_trans, refine, k, step=REFINE_STEP, faces_a=faces_a,
+                                        faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
+    return p2p_ab, C_ba, p2p_ba
 
 
 class Matcher:
@@ -165,9 +193,9 @@ class Matcher:
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
-                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT):
+                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
-        self.tta_scope, self.refine, self.feature_weight = tta_scope, refine, feature_weight
+        self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
@@ -200,9 +228,12 @@ class Matcher:
                                                 scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
-                opts = dict(refine=self.refine, feature_weight=self.feature_weight)
-                p2p_ab, C_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, **opts)
-                p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0] if both else None
+                # a partial A has no orthogonal map to average with: one-way refinement
+                opts = dict(refine=self.refine, feature_weight=self.feature_weight,
+                            bijective=self.bijective and not partial)
+                p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
+                if both and p2p_ba is None:
+                    p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **opts, **model.learned())
             t["map"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
@@ -224,17 +255,6 @@ class Matcher:
         p2p_ab, C_ba = zoomout(C_ba0, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k_final)
         p2p_ba = zoomout(C_ab, ops_b.evecs, ops_a.evecs, ops_b.evecs_trans, k_final)[0] if both else None
         return C_ba, p2p_ab, p2p_ba
-
-
-def refine_zoomout(p2p_ab, ops_a: ShapeOps, ops_b: ShapeOps, k_start: int, step: int = 80, faces_b=None,
-                   max_targets: int = 20000, emb=(None, None)):
-    """ZoomOut refinement of a point map: C_ba on the first k_start eigenfunctions of the map,
-    grown to the full basis in steps of `step`; emb = (emb_a, emb_b) extra coordinates of
-    every search (feature_embedding). Returns (p2p_ab, C_ba)."""
-    k_start = min(k_start, ops_a.evecs.shape[1])
-    C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k_start], ops_b.evecs[:, :k_start])
-    return zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, ops_a.evecs.shape[1], step=step,
-                   faces_b=faces_b, max_targets=max_targets, emb_a=emb[0], emb_b=emb[1])
 
 
 def mesh_area(mesh) -> float:

@@ -113,7 +113,7 @@ class Validator:
         errs = []
         with torch.no_grad():
             for (ma, oa), (mb, ob), ga, gb, geo in self.items:
-                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces)[0]
+                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces, faces_a=ma.faces)[0]
                 p2p = to_original(p2p.cpu().numpy(), ma, mb)
                 errs.append(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100)
         model.train()
