@@ -67,6 +67,23 @@ class TestMatchMechanics(unittest.TestCase):
         C = np.load(os.path.join(d, "C.npy"))
         self.assertEqual(C.shape, (30, 30))
 
+    def test_refinement_runs_both_ways_except_for_partial_or_large_shapes(self):
+        """Full shapes: both ways, and --both reuses that B -> A map; a partial A, a shape over
+        MAX_TARGETS (lowered here) and bijective=False: one way."""
+        from unittest import mock
+
+        a, b = self.files[1], self.files[2]  # areas within 1% (s0 has 13% less: detected as partial)
+        m = Matcher(self.model, tta=0, cache_dir=self.cache)
+        res = m.match(a, b, both=True)
+        self.assertTrue(res.info["bijective"])
+        self.assertEqual(res.p2p_ba.shape, (load_mesh(b).n_original,))
+        self.assertFalse(m.match(a, b, partial=True).info["bijective"])
+        with mock.patch("fmatch_cli.match.MAX_TARGETS", 100):
+            self.assertFalse(m.match(a, b).info["bijective"])
+        one_way = Matcher(self.model, tta=0, cache_dir=self.cache, bijective=False).match(a, b, both=True)
+        self.assertFalse(one_way.info["bijective"])
+        self.assertEqual(one_way.p2p_ba.shape, res.p2p_ba.shape)
+
     def test_tta_changes_nothing_on_disk_and_runs(self):
         m = Matcher(self.model, tta=2, cache_dir=self.cache)
         before = {k: v.clone() for k, v in m.model.state_dict().items()}

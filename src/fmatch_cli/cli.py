@@ -221,7 +221,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
                    "in the refinement's searches (0: plain ZoomOut).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
-                   "except for a partial A).")
+                   "except for a partial A or a shape over 20000 vertices).")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,

@@ -12,6 +12,9 @@ import torch
 from .nn.fmap_solver import _RowSolve
 
 
+MAX_TARGETS = 20000  # searches into a larger shape start from a subset of this size and descend
+
+
 def _chunk(n_cols: int, budget: int = 1 << 22) -> int:
     """Rows per chunk so that a (rows, n_cols) float32 block stays near 16 MB (cache-friendly)."""
     return max(1, min(4096, budget // max(n_cols, 1)))
@@ -90,7 +93,7 @@ def target_subset(n_b: int, faces_b, max_targets: int) -> torch.Tensor | None:
 
 
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
-                max_targets: int = 20000, nbrs: torch.Tensor | None = None,
+                max_targets: int = MAX_TARGETS, nbrs: torch.Tensor | None = None,
                 emb_a: torch.Tensor | None = None, emb_b: torch.Tensor | None = None) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
     spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a].
@@ -115,7 +118,7 @@ def spectral_points(C_ba, evecs_a, evecs_b, emb_a=None, emb_b=None):
     return query, base
 
 
-def search(query, base, faces_b=None, max_targets: int = 20000, nbrs=None) -> torch.Tensor:
+def search(query, base, faces_b=None, max_targets: int = MAX_TARGETS, nbrs=None) -> torch.Tensor:
     """Nearest row of base (n_b, d) for each row of query; for a base larger than max_targets
     (with faces_b), over a fixed random subset, then a greedy descent over B's edges."""
     n_b = base.shape[0]
@@ -183,7 +186,7 @@ def laplacian_fmap(desc_a, desc_b, evals_a, evals_b, evecs_trans_a, evecs_trans_
 
 
 def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5,
-            faces_b=None, max_targets: int = 20000, emb_a=None, emb_b=None):
+            faces_b=None, max_targets: int = MAX_TARGETS, emb_a=None, emb_b=None):
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
     faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search)."""
     k = C_ba.shape[0]
@@ -198,7 +201,8 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
 
 
 def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b, k_start: int, k_final: int,
-                 step: int = 80, faces_a=None, faces_b=None, max_targets: int = 20000, emb_a=None, emb_b=None):
+                 step: int = 80, faces_a=None, faces_b=None, max_targets: int = MAX_TARGETS,
+                 emb_a=None, emb_b=None):
     """Bidirectional ZoomOut from both point maps. At each size k (k_start, k_start + step, ...,
     k_final) the maps' functional maps, C_ba from p2p_ab and C_ab from p2p_ba, are averaged to
     C_ba = (C_ba + C_ab^T) / 2 (on an isometry both are orthogonal and C_ab = C_ba^T), and the

@@ -17,8 +17,8 @@ import torch
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import (feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap, searches_subset,
-                   target_subset, to_original, zoomout, zoomout_both)
+from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
+                   searches_subset, target_subset, to_original, zoomout, zoomout_both)
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -158,7 +158,7 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
     return _feature_map(F_a, F_b, faces_b, max_targets), _feature_map(F_b, F_a, faces_a, max_targets)
 
 
-def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = 20000,
+def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
@@ -228,9 +228,10 @@ class Matcher:
                                                 scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
-                # a partial A has no orthogonal map to average with: one-way refinement
+                # one way for a partial A (no orthogonal map to average with) and for shapes over
+                # MAX_TARGETS (there both directions' subset searches would double the map's time)
                 opts = dict(refine=self.refine, feature_weight=self.feature_weight,
-                            bijective=self.bijective and not partial)
+                            bijective=self.bijective and not partial and max(ops_a.n, ops_b.n) <= MAX_TARGETS)
                 p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
                 if both and p2p_ba is None:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
