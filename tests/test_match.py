@@ -7,6 +7,7 @@ import unittest
 
 import numpy as np
 import torch
+import trimesh
 
 torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
 
@@ -72,7 +73,7 @@ class TestMatchMechanics(unittest.TestCase):
         MAX_TARGETS (lowered here) and bijective=False: one way."""
         from unittest import mock
 
-        a, b = self.files[1], self.files[2]  # areas within 1% (s0 has 13% less: detected as partial)
+        a, b = self.files[0], self.files[1]  # closed, s0 with 13% less area: full shapes
         m = Matcher(self.model, tta=0, cache_dir=self.cache)
         res = m.match(a, b, both=True)
         self.assertTrue(res.info["bijective"])
@@ -83,6 +84,23 @@ class TestMatchMechanics(unittest.TestCase):
         one_way = Matcher(self.model, tta=0, cache_dir=self.cache, bijective=False).match(a, b, both=True)
         self.assertFalse(one_way.info["bijective"])
         self.assertEqual(one_way.p2p_ba.shape, res.p2p_ba.shape)
+
+    def test_partial_means_less_area_and_an_open_surface(self):
+        from fmatch_cli.match import looks_partial, mesh_area
+
+        closed = load_mesh(self.files[0])
+        cut = trimesh.Trimesh(closed.vertices, closed.faces, process=False)
+        keep = cut.vertices[cut.faces].mean(1)[:, 2] < 0.3  # faces below a plane: an open cap removed
+        path = os.path.join(self.tmp.name, "cut.obj")
+        trimesh.Trimesh(cut.vertices, cut.faces[keep]).export(path)
+        open_a = load_mesh(path)
+        ratio = mesh_area(open_a) / mesh_area(closed)
+        self.assertLess(ratio, 0.9)
+        self.assertTrue(looks_partial(open_a, ratio))
+        self.assertFalse(looks_partial(open_a, 0.95))
+        self.assertFalse(looks_partial(closed, 0.5))  # closed: another scale, not a part
+        res = Matcher(self.model, tta=0, cache_dir=self.cache).match(path, self.files[0])
+        self.assertTrue(res.info["partial"])
 
     def test_tta_changes_nothing_on_disk_and_runs(self):
         m = Matcher(self.model, tta=2, cache_dir=self.cache)

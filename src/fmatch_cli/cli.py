@@ -225,7 +225,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
-              help="A is a partial shape of B [default: detected from the area ratio].")
+              help="A is a partial shape of B [default: detected: an open A with less than 90% of B's area].")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")

@@ -19,6 +19,7 @@ from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
+from .mesh import unique_edges
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -216,7 +217,7 @@ class Matcher:
         t["preprocess"] = time.perf_counter()
         area_ratio = float(mesh_area(mesh_a) / max(mesh_area(mesh_b), 1e-30))
         if partial is None:
-            partial = area_ratio < 0.9
+            partial = looks_partial(mesh_a, area_ratio)
         info = dict(vertices_a=mesh_a.n_original, vertices_b=mesh_b.n_original, method=self.method,
                     partial=bool(partial))
         if self.method == "zoomout":
@@ -256,6 +257,14 @@ class Matcher:
         p2p_ab, C_ba = zoomout(C_ba0, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k_final)
         p2p_ba = zoomout(C_ab, ops_b.evecs, ops_a.evecs, ops_b.evecs_trans, k_final)[0] if both else None
         return C_ba, p2p_ab, p2p_ba
+
+
+def looks_partial(mesh_a, area_ratio: float) -> bool:
+    """Whether A looks like a part of B: less than 90% of B's area and, for a mesh, an open
+    surface (a closed A with less area is the same kind of shape at another scale)."""
+    if area_ratio >= 0.9:
+        return False
+    return len(mesh_a.faces) == 0 or bool((unique_edges(mesh_a.faces, mesh_a.n_vertices)[1] == 1).any())
 
 
 def mesh_area(mesh) -> float:
