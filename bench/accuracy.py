@@ -155,6 +155,9 @@ def main():
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--no-markdown", action="store_true")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the table from accuracy.json")
+    ap.add_argument("--model", default=None,
+                    help="shipped model name or checkpoint for every dataset [default: smal for SMAL_r when "
+                         "installed, else faust]")
     ap.add_argument("--methods", default="network,tta,zoomout",
                     help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
@@ -179,8 +182,8 @@ def main():
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
     for ds in ([] if args.markdown_only else names):  # each measured row records its command
         pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
-        model = "smal" if ds == "smal" and os.path.exists(
-            os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust"
+        model = args.model or ("smal" if ds == "smal" and os.path.exists(
+            os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
         rows = results.get(ds, {})
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:

@@ -215,7 +215,7 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 0.22, median 0 (81% exact); a random map scores ~50
+        # measured with the shipped model: mean 0.23, median 0 (81% exact); a random map scores ~50
         self.assertLess(err.mean() * 100, 1.5)
         self.assertLess(np.median(err) * 100, 0.5)
 
@@ -263,8 +263,8 @@ class TestShippedModel(unittest.TestCase):
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
         self.assertEqual(tuple(refined_ba.shape), (ob.n,))
-        # measured: plain 1.01, plain ZoomOut 0.71, one way 0.34, both ways 0.21 (B -> A 0.12),
-        # both ways over a subset of 1500 of 3012 vertices 0.36 (0.22)
+        # measured: plain 0.79, plain ZoomOut 0.71, one way 0.34, both ways 0.23 (B -> A 0.15),
+        # both ways over a subset of 1500 of 3012 vertices 0.35 (0.24)
         self.assertLess(err(one_way), 0.7 * err(plain))
         self.assertLess(err(refined), 0.9 * err(one_way))
         self.assertLess(err(refined_ba), 0.7 * err(plain))
