@@ -47,7 +47,8 @@ def orthogonality(C_xy, C_yx, diag_x=None, diag_y=None):
     return frob2(C_xy.T @ C_xy - Dx) + frob2(C_yx.T @ C_yx - Dy)
 
 
-def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU, bias_b: torch.Tensor | None = None) -> torch.Tensor:
+def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU,
+             bias_b: torch.Tensor | None = None) -> torch.Tensor:
     """Pi_ab (n_a, n_b) = row-softmax(F_a F_b^T / tau + bias_b) of L2-normalised features:
     each vertex of A over vertices of B (bias_b (n_b,): a sample's log importance weights)."""
     logits = normalize(F_a) @ normalize(F_b).T / tau

@@ -19,7 +19,6 @@ from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
-from .mesh import unique_edges
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -177,8 +176,8 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     emb_a, emb_b = feature_embedding(F_a, F_b, weight=feature_weight) if feature_weight > 0 else (None, None)
     k = ops_a.evecs.shape[1]
     if not bijective:
-        p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
-        C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:min(refine, k)], ops_b.evecs[:, :min(refine, k)])
+        p2p_ab, k0 = _feature_map(F_a, F_b, faces_b, max_targets), min(refine, k)
+        C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0], ops_b.evecs[:, :k0])
         p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=REFINE_STEP,
                                faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
         return p2p_ab, C_ba, None
@@ -231,8 +230,10 @@ class Matcher:
             with torch.no_grad():
                 # one way for a partial A (no orthogonal map to average with) and for shapes over
                 # MAX_TARGETS (there both directions' subset searches would double the map's time)
+                large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
+                    searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
                 opts = dict(refine=self.refine, feature_weight=self.feature_weight,
-                            bijective=self.bijective and not partial and max(ops_a.n, ops_b.n) <= MAX_TARGETS)
+                            bijective=self.bijective and not partial and not large)
                 p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
                 if both and p2p_ba is None:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
@@ -262,9 +263,7 @@ class Matcher:
 def looks_partial(mesh_a, area_ratio: float) -> bool:
     """Whether A looks like a part of B: less than 90% of B's area and, for a mesh, an open
     surface (a closed A with less area is the same kind of shape at another scale)."""
-    if area_ratio >= 0.9:
-        return False
-    return len(mesh_a.faces) == 0 or bool((unique_edges(mesh_a.faces, mesh_a.n_vertices)[1] == 1).any())
+    return area_ratio < 0.9 and (mesh_a.is_point_cloud or mesh_a.open_surface)
 
 
 def mesh_area(mesh) -> float:

@@ -43,6 +43,7 @@ class Mesh:
     kept: (n,) int64, original index of each cleaned vertex.
     to_cleaned: (n_original,) int64, cleaned vertex standing for each original
         vertex (itself where kept, else the nearest kept vertex).
+    open_surface: some edge has only one face (a boundary: a cut, a hole, a partial scan).
     """
 
     vertices: np.ndarray
@@ -52,6 +53,7 @@ class Mesh:
     path: str = ""
     warnings: list = field(default_factory=list)
     non_manifold: bool = False
+    open_surface: bool = False
     n_components: int = 1
 
     @property
@@ -649,10 +651,11 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
         sv = np.linalg.svd(c[:: max(1, len(c) // 20000)], compute_uv=False)
         if sv[1] <= 1e-9 * sv[0]:
             _fail(path, "point cloud is degenerate (all points on a line)")
-    non_manifold = False
+    non_manifold = open_surface = False
     ncomp = 1
     if not point_cloud:
         _, counts = unique_edges(f, len(v))
+        open_surface = bool((counts == 1).any())
         if (counts > 2).any():
             non_manifold = True
             warnings.append(f"{int((counts > 2).sum())} non-manifold edges: using the robust Laplacian")
@@ -663,7 +666,7 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
                             f"{', '.join(map(str, sizes[:5]))}{', ...' if ncomp > 5 else ''}); "
                             "each piece is matched through the shared spectrum")
     return Mesh(vertices=v, faces=f, kept=kept, to_cleaned=to_cleaned, path=str(path),
-                warnings=warnings, non_manifold=non_manifold, n_components=int(ncomp))
+                warnings=warnings, non_manifold=non_manifold, open_surface=open_surface, n_components=int(ncomp))
 
 
 _READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl}
