@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from fmatch_cli.evaluate import geodesic_errors
-from fmatch_cli.maps import nn_query_both, zoomout, zoomout_both
+from fmatch_cli.maps import candidate_pairs, nn_query_both, sinkhorn_maps, zoomout, zoomout_both
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.preprocess import load_shape
 
@@ -24,6 +24,52 @@ class TestNnQueryBoth(unittest.TestCase):
             self.assertTrue(torch.equal(p2p_ba, D.argmin(0)))
 
 
+class TestCandidatePairs(unittest.TestCase):
+    def test_nearest_rows_and_every_column(self):
+        g = torch.Generator().manual_seed(1)
+        a, b = torch.randn(200, 6, generator=g), torch.randn(150, 6, generator=g)
+        D2 = torch.cdist(a.double(), b.double()) ** 2
+        rows, cols, d2 = candidate_pairs(a, b, k_nn=5, chunk=17)
+        self.assertTrue(torch.allclose(d2.double(), D2[rows, cols], atol=1e-4))
+        pairs = set(zip(rows.tolist(), cols.tolist()))
+        self.assertEqual(len(pairs), len(rows))                       # no pair twice
+        for i in range(200):                                          # each a's 5 nearest b
+            self.assertTrue({(i, j) for j in D2[i].argsort()[:5].tolist()} <= pairs)
+        for j in range(150):                                          # each b's nearest a
+            self.assertIn((int(D2[:, j].argmin()), j), pairs)
+
+
+class TestSinkhornMaps(unittest.TestCase):
+    def test_matches_dense_transport_plan(self):
+        """With every pair a candidate, the maps are the rows' and columns' maxima of the dense
+        log-domain Sinkhorn plan."""
+        g = torch.Generator().manual_seed(2)
+        a, b = torch.randn(60, 3, generator=g).double(), torch.randn(50, 3, generator=g).double()
+        ma, mb = torch.rand(60, generator=g).double() + 0.5, torch.rand(50, generator=g).double() + 0.5
+        p2p_ab, p2p_ba = sinkhorn_maps(a, b, ma, mb, eps_scale=0.3, iters=50, k_nn=50)
+        D2 = torch.cdist(a, b) ** 2
+        eps = 0.3 * float(D2.min(1).values.median())
+        la, lb = torch.log(ma / ma.sum()), torch.log(mb / mb.sum())
+        g_ = torch.zeros(50, dtype=torch.float64)
+        for _ in range(50):
+            f = -torch.logsumexp(g_[None] - D2 / eps + lb[None], 1)
+            g_ = -torch.logsumexp(f[:, None] - D2 / eps + la[:, None], 0)
+        logP = f[:, None] + g_[None] - D2 / eps + la[:, None] + lb[None]
+        self.assertTrue(torch.equal(p2p_ab, logP.argmax(1)))
+        self.assertTrue(torch.equal(p2p_ba, logP.argmax(0)))
+
+    def test_spreads_where_nearest_neighbours_pile_up(self):
+        """A = 0, 1, 2, ..., B = A + 0.6: nearest neighbours send a_0 and a_1 to b_0 and nothing
+        to the last b; the plan with equal areas pairs a_i with b_i both ways."""
+        a = torch.arange(8, dtype=torch.float64)[:, None]
+        b = a + 0.6
+        self.assertEqual(int(nn_query_both(a, b)[0][1]), 0)
+        m = torch.ones(8, dtype=torch.float64)
+        p2p_ab, p2p_ba = sinkhorn_maps(a, b, m, m, eps_scale=0.3, iters=200, k_nn=4)
+        self.assertTrue(torch.equal(p2p_ab, torch.arange(8)))
+        self.assertTrue(torch.equal(p2p_ba, torch.arange(8)))
+
+
 class TestZoomoutBoth(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
@@ -35,6 +81,17 @@ class TestZoomoutBoth(unittest.TestCase):
     def run_both(self, p2p_ab, p2p_ba, **kw):
         o = self.ops
         return zoomout_both(p2p_ab, p2p_ba, o.evecs, o.evecs, o.evecs_trans, o.evecs_trans, 20, 60, step=20, **kw)
+
+    def scrambled_maps(self):
+        """Two identity maps with a third of their vertices each sent to random vertices."""
+        n, g = self.ops.n, torch.Generator().manual_seed(0)
+        maps = []
+        for _ in range(2):
+            p2p = torch.arange(n)
+            bad = torch.randperm(n, generator=g)[: n // 3]
+            p2p[bad] = torch.randint(0, n, (len(bad),), generator=g)
+            maps.append(p2p)
+        return maps
 
     def test_identity_is_a_fixed_point(self):
         """Up to the float32 search's ties between neighbouring vertices (measured 0.008)."""
@@ -49,13 +106,8 @@ class TestZoomoutBoth(unittest.TestCase):
         """A shape onto itself, a third of each map's vertices sent to random vertices: both ways
         together come closer to the identity than ZoomOut on A -> B alone; over a subset of the
         targets with descent over the edges, nearly as much."""
-        n, g = self.ops.n, torch.Generator().manual_seed(0)
-        maps = []
-        for _ in range(2):
-            p2p = torch.arange(n)
-            bad = torch.randperm(n, generator=g)[: n // 3]
-            p2p[bad] = torch.randint(0, n, (len(bad),), generator=g)
-            maps.append(p2p)
+        n = self.ops.n
+        maps = self.scrambled_maps()
         o = self.ops
         one_way = zoomout(o.evecs_trans[:20] @ o.evecs[maps[0], :20], o.evecs, o.evecs, o.evecs_trans, 60, step=20)[0]
         p2p_ab, p2p_ba, _ = self.run_both(*maps)
@@ -65,6 +117,21 @@ class TestZoomoutBoth(unittest.TestCase):
         self.assertLess(self.err(p2p_ba), 0.2 * self.err(maps[1]))
         self.assertLess(self.err(sub_ab), self.err(p2p_ab) + 0.5)
         self.assertLess(self.err(sub_ba), self.err(p2p_ba) + 0.5)
+
+    def test_transport_plan_ending(self):
+        """Ending with the transport plan (vertex areas as marginals) keeps the identity and
+        repairs the scrambled maps better than ending with nearest neighbours."""
+        o = self.ops
+        ident = torch.arange(o.n)
+        p2p_ab, p2p_ba, _ = self.run_both(ident, ident, mass_a=o.mass, mass_b=o.mass)
+        self.assertLess(self.err(p2p_ab), 0.05)
+        self.assertLess(self.err(p2p_ba), 0.05)
+        maps = self.scrambled_maps()
+        near_ab, near_ba, _ = self.run_both(*maps)
+        plan_ab, plan_ba, _ = self.run_both(*maps, mass_a=o.mass, mass_b=o.mass)
+        # measured: identity 0.008 / 0.008; nearest 1.81 / 1.46, plan 1.27 / 1.21
+        self.assertLess(self.err(plan_ab), 0.9 * self.err(near_ab))
+        self.assertLess(self.err(plan_ba), 0.9 * self.err(near_ba))
 
 
 if __name__ == "__main__":

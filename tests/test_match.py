@@ -69,21 +69,27 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertEqual(C.shape, (30, 30))
 
     def test_refinement_runs_both_ways_except_for_partial_or_large_shapes(self):
-        """Full shapes: both ways, and --both reuses that B -> A map; a partial A, a shape over
-        MAX_TARGETS (lowered here) and bijective=False: one way."""
+        """Full shapes: both ways, ending with the transport plan unless sinkhorn=False, and --both
+        reuses that B -> A map; a partial A, a shape over MAX_TARGETS (lowered here) and
+        bijective=False: one way."""
         from unittest import mock
 
         a, b = self.files[0], self.files[1]  # closed, s0 with 13% less area: full shapes
         m = Matcher(self.model, tta=0, cache_dir=self.cache)
         res = m.match(a, b, both=True)
         self.assertTrue(res.info["bijective"])
+        self.assertTrue(res.info["sinkhorn"])
         self.assertEqual(res.p2p_ba.shape, (load_mesh(b).n_original,))
         self.assertFalse(m.match(a, b, partial=True).info["bijective"])
         with mock.patch("fmatch_cli.match.MAX_TARGETS", 100):
             self.assertFalse(m.match(a, b).info["bijective"])
         one_way = Matcher(self.model, tta=0, cache_dir=self.cache, bijective=False).match(a, b, both=True)
         self.assertFalse(one_way.info["bijective"])
+        self.assertFalse(one_way.info["sinkhorn"])
         self.assertEqual(one_way.p2p_ba.shape, res.p2p_ba.shape)
+        nearest = Matcher(self.model, tta=0, cache_dir=self.cache, sinkhorn=False).match(a, b)
+        self.assertTrue(nearest.info["bijective"])
+        self.assertFalse(nearest.info["sinkhorn"])
 
     def test_partial_means_less_area_and_an_open_surface(self):
         from fmatch_cli.match import looks_partial, mesh_area
@@ -233,7 +239,8 @@ class TestShippedModel(unittest.TestCase):
 
     def test_refinement_and_the_large_mesh_path(self):
         """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
-        good feature map, refining both directions together improves on one way, plain ZoomOut
+        good feature map, refining both directions together improves on one way, ending with the
+        transport plan improves on ending with nearest neighbours, plain ZoomOut
         keeps it about as good (these two meshes share their connectivity, which favours the plain
         map); the subset search for large shapes (forced by max_targets < n) stays close to the
         full search."""
@@ -255,6 +262,7 @@ class TestShippedModel(unittest.TestCase):
             plain, C_plain, none = network_p2p(F_a, F_b, oa, ob, sb.faces, refine=0, **faces)
             one_way, _, none2 = network_p2p(F_a, F_b, oa, ob, sb.faces, bijective=False, **faces)
             refined, C, refined_ba = network_p2p(F_a, F_b, oa, ob, sb.faces, **faces)
+            nearest, _, nearest_ba = network_p2p(F_a, F_b, oa, ob, sb.faces, sinkhorn=False, **faces)
             zoomout = network_p2p(F_a, F_b, oa, ob, sb.faces, feature_weight=0, **faces)[0]
             subset, _, subset_ba = network_p2p(F_a, F_b, oa, ob, sb.faces, max_targets=1500, **faces)
         self.assertIsNone(none)
@@ -263,10 +271,13 @@ class TestShippedModel(unittest.TestCase):
         self.assertEqual(tuple(C.shape), (oa.evecs.shape[1],) * 2)
         self.assertEqual(tuple(C_plain.shape), tuple(C.shape))
         self.assertEqual(tuple(refined_ba.shape), (ob.n,))
-        # measured: plain 0.79, plain ZoomOut 0.71, one way 0.34, both ways 0.23 (B -> A 0.15),
-        # both ways over a subset of 1500 of 3012 vertices 0.35 (0.24)
+        # measured: plain 0.79, plain ZoomOut 0.71, one way 0.34, both ways 0.12 (B -> A 0.12),
+        # both ways ending with nearest neighbours 0.23 (0.15), both ways over a subset of 1500 of
+        # 3012 vertices (no transport plan there) 0.35 (0.24)
         self.assertLess(err(one_way), 0.7 * err(plain))
         self.assertLess(err(refined), 0.9 * err(one_way))
+        self.assertLess(err(refined), 0.8 * err(nearest))
+        self.assertLess(err(refined_ba), err(nearest_ba))
         self.assertLess(err(refined_ba), 0.7 * err(plain))
         self.assertLess(err(zoomout), err(plain) + 0.5)
         self.assertLess(err(subset), err(refined) + 0.5)

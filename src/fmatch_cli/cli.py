@@ -222,6 +222,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
+@click.option("--nearest", is_flag=True,
+              help="End the both-ways refinement with nearest neighbours instead of the transport plan "
+                   "(faster; see README, 'How it works').")
 @click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
 @click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
 @click.option("--partial/--full", "partial", default=None,
@@ -235,7 +238,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -252,7 +255,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     torch.set_num_threads(1)
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
-                  refine=refine, feature_weight=feature_weight, bijective=not one_way)
+                  refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

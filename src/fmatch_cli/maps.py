@@ -13,6 +13,8 @@ from .nn.fmap_solver import _RowSolve
 
 
 MAX_TARGETS = 20000  # searches into a larger shape start from a subset of this size and descend
+SINKHORN_EPS = 0.3  # entropy of the final assignment, times the median nearest squared distance
+SINKHORN_ITERS = 30
 
 
 def _chunk(n_cols: int, budget: int = 1 << 22) -> int:
@@ -31,14 +33,20 @@ def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int | None = No
     return out
 
 
+def _augmented(points_a: torch.Tensor, points_b: torch.Tensor):
+    """Rows [a, |a|^2, 1] (n_a, d + 2) and columns [-2b, 1, |b|^2] (d + 2, n_b): their product
+    is the matrix of squared distances |a - b|^2."""
+    one_a, one_b = points_a.new_ones(points_a.shape[0], 1), points_b.new_ones(points_b.shape[0], 1)
+    aug_a = torch.cat([points_a, (points_a * points_a).sum(1, keepdim=True), one_a], 1)
+    return aug_a, torch.cat([-2 * points_b, one_b, (points_b * points_b).sum(1, keepdim=True)], 1).T.contiguous()
+
+
 def nn_query_both(points_a: torch.Tensor, points_b: torch.Tensor, chunk: int | None = None):
     """Nearest neighbours both ways between point sets (n_a, d) and (n_b, d) in one pass over
     their distances: (p2p_ab (n_a,), the nearest b of each a; p2p_ba (n_b,), the nearest a of
     each b). Chunked over A; |a - b|^2 as one product of the augmented rows [a, |a|^2, 1] and
     [-2b, 1, |b|^2]."""
-    one_a, one_b = points_a.new_ones(points_a.shape[0], 1), points_b.new_ones(points_b.shape[0], 1)
-    aug_a = torch.cat([points_a, (points_a * points_a).sum(1, keepdim=True), one_a], 1)
-    aug_b_t = torch.cat([-2 * points_b, one_b, (points_b * points_b).sum(1, keepdim=True)], 1).T.contiguous()
+    aug_a, aug_b_t = _augmented(points_a, points_b)
     p2p_ab = torch.empty(points_a.shape[0], dtype=torch.long, device=points_a.device)
     best = torch.full((points_b.shape[0],), float("inf"), dtype=points_a.dtype, device=points_a.device)
     p2p_ba = torch.zeros(points_b.shape[0], dtype=torch.long, device=points_a.device)
@@ -50,6 +58,72 @@ def nn_query_both(points_a: torch.Tensor, points_b: torch.Tensor, chunk: int | N
         closer = v < best
         best = torch.where(closer, v, best)
         p2p_ba = torch.where(closer, i + s, p2p_ba)
+    return p2p_ab, p2p_ba
+
+
+def candidate_pairs(points_a: torch.Tensor, points_b: torch.Tensor, k_nn: int = 32, chunk: int | None = None):
+    """(rows, cols, d2): each a's k_nn nearest b, and each b's nearest a where that pair is
+    not among them already, with squared distances, from one chunked pass over the distances
+    (the augmented product of nn_query_both). Every a and every b has a candidate."""
+    n_a, n_b = points_a.shape[0], points_b.shape[0]
+    k_nn = min(k_nn, n_b)
+    aug_a, aug_b_t = _augmented(points_a, points_b)
+    row_d, row_j = [], []
+    best = points_a.new_full((n_b,), float("inf"))
+    best_i = torch.zeros(n_b, dtype=torch.long, device=points_a.device)
+    chunk = chunk or _chunk(n_b)
+    for s in range(0, n_a, chunk):
+        D = aug_a[s:s + chunk] @ aug_b_t
+        d, j = torch.topk(D, k_nn, dim=1, largest=False)
+        row_d.append(d), row_j.append(j)
+        v, i = D.min(0)
+        closer = v < best
+        best, best_i = torch.where(closer, v, best), torch.where(closer, i + s, best_i)
+    rows = torch.arange(n_a, device=points_a.device).repeat_interleave(k_nn)
+    cols, d2 = torch.cat(row_j).reshape(-1), torch.cat(row_d).reshape(-1)
+    all_b = torch.arange(n_b, device=points_a.device)
+    new = ~torch.isin(best_i * n_b + all_b, rows * n_b + cols)
+    return (torch.cat([rows, best_i[new]]), torch.cat([cols, all_b[new]]),
+            torch.cat([d2, best[new]]).clamp(min=0))
+
+
+def _scatter_lse(x: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """log sum exp of x over the entries of each index value (n,)."""
+    m = x.new_full((n,), float("-inf")).scatter_reduce(0, index, x, "amax")
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    return m + torch.log(x.new_zeros(n).index_add_(0, index, torch.exp(x - m[index])))
+
+
+def _scatter_argmax(x: torch.Tensor, index: torch.Tensor, other: torch.Tensor, n: int) -> torch.Tensor:
+    """For each index value, the `other` of its entry with the largest x."""
+    m = x.new_full((n,), float("-inf")).scatter_reduce(0, index, x, "amax")
+    top = x >= m[index]
+    out = torch.zeros(n, dtype=torch.long, device=x.device)
+    out[index[top]] = other[top]
+    return out
+
+
+def sinkhorn_maps(points_a: torch.Tensor, points_b: torch.Tensor, mass_a: torch.Tensor, mass_b: torch.Tensor,
+                  eps_scale: float = SINKHORN_EPS, iters: int = SINKHORN_ITERS, k_nn: int = 32):
+    """(p2p_ab, p2p_ba): the largest entry of each row and each column of the entropic optimal
+    transport plan between A and B (marginals: the vertex areas) for the cost |a - b|^2,
+    restricted to candidate pairs (candidate_pairs). Unlike nearest neighbours, the plan
+    spreads A's area evenly over B, so many vertices of A cannot pile onto one of B. The
+    entropy is eps_scale times the median squared distance from a point of A to its nearest
+    b; log-domain iterations, O((n_a + n_b) k_nn) memory."""
+    n_a, n_b = points_a.shape[0], points_b.shape[0]
+    rows, cols, d2 = candidate_pairs(points_a, points_b, k_nn)
+    nearest = d2.new_full((n_a,), float("inf")).scatter_reduce(0, rows, d2, "amin")
+    eps = eps_scale * float(nearest.median()) + 1e-12
+    cost = d2 / eps
+    log_a = torch.log(mass_a / mass_a.sum())
+    log_b = torch.log(mass_b / mass_b.sum())
+    g = d2.new_zeros(n_b)
+    for _ in range(iters):
+        f = -_scatter_lse(g[cols] - cost + log_b[cols], rows, n_a)
+        g = -_scatter_lse(f[rows] - cost + log_a[rows], cols, n_b)
+    p2p_ab = _scatter_argmax(g[cols] - cost + log_b[cols], rows, cols, n_a)
+    p2p_ba = _scatter_argmax(f[rows] - cost + log_a[rows], cols, rows, n_b)
     return p2p_ab, p2p_ba
 
 
@@ -202,14 +276,16 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
 
 def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b, k_start: int, k_final: int,
                  step: int = 80, faces_a=None, faces_b=None, max_targets: int = MAX_TARGETS,
-                 emb_a=None, emb_b=None):
+                 emb_a=None, emb_b=None, mass_a=None, mass_b=None):
     """Bidirectional ZoomOut from both point maps. At each size k (k_start, k_start + step, ...,
     k_final) the maps' functional maps, C_ba from p2p_ab and C_ab from p2p_ba, are averaged to
     C_ba = (C_ba + C_ab^T) / 2 (on an isometry both are orthogonal and C_ab = C_ba^T), and the
     two point maps are the nearest neighbours both ways between Phi_a C_ba and Phi_b (joined by
     emb_a, emb_b): one pass over their distances (nn_query_both), or, where a shape is larger
     than max_targets (faces given), a subset search with descent over its edges each way.
-    Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
+    mass_a, mass_b (vertex areas): given, the final maps are read from the entropic transport
+    plan between the final points (sinkhorn_maps) instead of nearest neighbours (not for
+    shapes over max_targets). Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
     n_a, n_b = evecs_a.shape[0], evecs_b.shape[0]
     large_a, large_b = searches_subset(n_a, faces_a, max_targets), searches_subset(n_b, faces_b, max_targets)
     nbrs_a = neighbours(faces_a, n_a) if large_a else None
@@ -222,6 +298,8 @@ def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b,
         if large_a or large_b:
             p2p_ab = search(points_a, points_b, faces_b, max_targets, nbrs_b)
             p2p_ba = search(points_b, points_a, faces_a, max_targets, nbrs_a)
+        elif k >= k_final and mass_a is not None:
+            p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, mass_a, mass_b)
         else:
             p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
         if k >= k_final:

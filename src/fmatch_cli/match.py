@@ -160,7 +160,7 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
 
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
-                bijective: bool = True, faces_a=None):
+                bijective: bool = True, faces_a=None, sinkhorn: bool = True):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -168,7 +168,8 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     each of its searches in the spectral embedding joined by the features' 32 principal
     coordinates times feature_weight (0: plain ZoomOut). bijective: refine A -> B and B -> A
     together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
-    else A -> B alone (p2p_ba None). Chunked, no n x n matrix; on a shape larger than
+    else A -> B alone (p2p_ba None); sinkhorn: the both-ways refinement reads its final maps
+    from the entropic transport plan (maps.sinkhorn_maps). Chunked, no n x n matrix; on a shape larger than
     max_targets the searches into it start from a random subset and descend over its edges."""
     if not refine:
         p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
@@ -184,7 +185,9 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     p2p_ab, p2p_ba = _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
     p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
                                         ops_b.evecs_trans, refine, k, step=REFINE_STEP, faces_a=faces_a,
-                                        faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
+                                        faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b,
+                                        mass_a=ops_a.mass if sinkhorn else None,
+                                        mass_b=ops_b.mass if sinkhorn else None)
     return p2p_ab, C_ba, p2p_ba
 
 
@@ -193,9 +196,11 @@ class Matcher:
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
-                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True):
+                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
+                 sinkhorn: bool = True):
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
+        self.sinkhorn = sinkhorn
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
@@ -232,8 +237,9 @@ class Matcher:
                 # MAX_TARGETS (there both directions' subset searches would double the map's time)
                 large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
                     searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
-                opts = dict(refine=self.refine, feature_weight=self.feature_weight,
-                            bijective=self.bijective and not partial and not large)
+                bijective = self.bijective and not partial and not large
+                opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
+                            sinkhorn=self.sinkhorn and bijective)  # the plan ends the both-ways refinement only
                 p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
                 if both and p2p_ba is None:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
