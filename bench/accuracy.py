@@ -144,6 +144,22 @@ def replace_section(path, title, text):
     os.replace(path + ".tmp", path)
 
 
+def _store(res_path, ds, rows) -> dict:
+    """Write one dataset's rows into accuracy.json as it is now (runs for other datasets may be
+    going on beside this one), atomically; returns the whole file's results."""
+    results = {}
+    if os.path.exists(res_path):
+        with open(res_path) as fh:
+            results = json.load(fh)
+    results[ds] = rows
+    os.makedirs(os.path.dirname(res_path), exist_ok=True)
+    tmp = f"{res_path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as fh:
+        json.dump(results, fh, indent=1)
+    os.replace(tmp, res_path)
+    return results
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
@@ -201,10 +217,7 @@ def main():
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
         if ds in PAPER_ZOOMOUT:
             rows["paper's ZoomOut"] = {"quoted": PAPER_ZOOMOUT[ds]}
-        results[ds] = rows
-        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-        with open(res_path, "w") as fh:
-            json.dump(results, fh, indent=1)
+        results = _store(res_path, ds, rows)
     if not args.no_markdown:
         replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Accuracy", write_markdown(results))
     for ds, rows in results.items():

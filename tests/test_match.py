@@ -221,7 +221,7 @@ class TestShippedModel(unittest.TestCase):
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
         err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 0.23, median 0 (81% exact); a random map scores ~50
+        # measured with the shipped model: mean 0.10, median 0 (90% exact); a random map scores ~50
         self.assertLess(err.mean() * 100, 1.5)
         self.assertLess(np.median(err) * 100, 0.5)
 
