@@ -145,13 +145,13 @@ def replace_section(path, title, text):
 
 
 def _store(res_path, ds, rows) -> dict:
-    """Write one dataset's rows into accuracy.json as it is now (runs for other datasets may be
-    going on beside this one), atomically; returns the whole file's results."""
+    """Write the rows just measured for one dataset into accuracy.json as it is now (other runs
+    may be going on beside this one), atomically; returns the whole file's results."""
     results = {}
     if os.path.exists(res_path):
         with open(res_path) as fh:
             results = json.load(fh)
-    results[ds] = rows
+    results.setdefault(ds, {}).update(rows)
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     tmp = f"{res_path}.{os.getpid()}.tmp"
     with open(tmp, "w") as fh:
@@ -174,6 +174,9 @@ def main():
     ap.add_argument("--model", default=None,
                     help="shipped model name or checkpoint for every dataset [default: smal for SMAL_r when "
                          "installed, else faust]")
+    ap.add_argument("--tta-part", default=None,
+                    help="I/N: the TTA row measures every N-th pair of its sample from the I-th (1-based), "
+                         "stored as its own row, so N processes can share a long TTA run")
     ap.add_argument("--methods", default="network,tta,zoomout",
                     help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
@@ -200,14 +203,17 @@ def main():
         pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
         model = args.model or ("smal" if ds == "smal" and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
-        rows = results.get(ds, {})
+        rows = {}  # the rows measured now; the others stay as accuracy.json has them when this one ends
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
             rows[f"fmatch ({model} model), no TTA"] = dict(run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA"),
                                                           command=cmd)
         if "tta" in methods and args.tta > 0 and args.tta_pairs > 0:
-            sub = subset(pairs, args.tta_pairs)
-            rows[f"fmatch ({model} model), TTA {args.tta}"] = dict(
+            sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
+            if args.tta_part:
+                i, n = (int(x) for x in args.tta_part.split("/"))
+                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            rows[label] = dict(
                 run(Matcher(model, tta=args.tta, cache_dir=cache), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
             rows["zoomout baseline (WKS + ZoomOut)"] = dict(
