@@ -33,58 +33,63 @@ def nn_query(query: torch.Tensor, database: torch.Tensor, chunk: int | None = No
     return out
 
 
-def _augmented(points_a: torch.Tensor, points_b: torch.Tensor):
-    """Rows [a, |a|^2, 1] (n_a, d + 2) and columns [-2b, 1, |b|^2] (d + 2, n_b): their product
-    is the matrix of squared distances |a - b|^2."""
+def _distance_blocks(points_a: torch.Tensor, points_b: torch.Tensor, chunk: int | None = None):
+    """Yields (start, D) for consecutive blocks of rows of A: D (rows, n_b) the squared
+    distances |a - b|^2, one product of the augmented rows [a, |a|^2, 1] and columns
+    [-2b, 1, |b|^2]."""
     one_a, one_b = points_a.new_ones(points_a.shape[0], 1), points_b.new_ones(points_b.shape[0], 1)
     aug_a = torch.cat([points_a, (points_a * points_a).sum(1, keepdim=True), one_a], 1)
-    return aug_a, torch.cat([-2 * points_b, one_b, (points_b * points_b).sum(1, keepdim=True)], 1).T.contiguous()
+    aug_b_t = torch.cat([-2 * points_b, one_b, (points_b * points_b).sum(1, keepdim=True)], 1).T.contiguous()
+    chunk = chunk or _chunk(points_b.shape[0])
+    for s in range(0, points_a.shape[0], chunk):
+        yield s, aug_a[s:s + chunk] @ aug_b_t
+
+
+class _ColumnMinimum:
+    """Running minimum of each column over blocks of rows: for each b (n_b,), its nearest a
+    (`index`) and the squared distance to it (`value`)."""
+
+    def __init__(self, n_b: int, like: torch.Tensor):
+        self.value = like.new_full((n_b,), float("inf"))
+        self.index = torch.zeros(n_b, dtype=torch.long, device=like.device)
+
+    def update(self, D: torch.Tensor, start: int):
+        v, i = D.min(0)
+        closer = v < self.value
+        self.value = torch.where(closer, v, self.value)
+        self.index = torch.where(closer, i + start, self.index)
 
 
 def nn_query_both(points_a: torch.Tensor, points_b: torch.Tensor, chunk: int | None = None):
     """Nearest neighbours both ways between point sets (n_a, d) and (n_b, d) in one pass over
     their distances: (p2p_ab (n_a,), the nearest b of each a; p2p_ba (n_b,), the nearest a of
-    each b). Chunked over A; |a - b|^2 as one product of the augmented rows [a, |a|^2, 1] and
-    [-2b, 1, |b|^2]."""
-    aug_a, aug_b_t = _augmented(points_a, points_b)
+    each b). Chunked over A (_distance_blocks)."""
     p2p_ab = torch.empty(points_a.shape[0], dtype=torch.long, device=points_a.device)
-    best = torch.full((points_b.shape[0],), float("inf"), dtype=points_a.dtype, device=points_a.device)
-    p2p_ba = torch.zeros(points_b.shape[0], dtype=torch.long, device=points_a.device)
-    chunk = chunk or _chunk(points_b.shape[0])
-    for s in range(0, points_a.shape[0], chunk):
-        D = aug_a[s:s + chunk] @ aug_b_t
-        p2p_ab[s:s + chunk] = D.argmin(1)
-        v, i = D.min(0)
-        closer = v < best
-        best = torch.where(closer, v, best)
-        p2p_ba = torch.where(closer, i + s, p2p_ba)
-    return p2p_ab, p2p_ba
+    col = _ColumnMinimum(points_b.shape[0], points_a)
+    for s, D in _distance_blocks(points_a, points_b, chunk):
+        p2p_ab[s:s + D.shape[0]] = D.argmin(1)
+        col.update(D, s)
+    return p2p_ab, col.index
 
 
 def candidate_pairs(points_a: torch.Tensor, points_b: torch.Tensor, k_nn: int = 32, chunk: int | None = None):
     """(rows, cols, d2): each a's k_nn nearest b, and each b's nearest a where that pair is
     not among them already, with squared distances, from one chunked pass over the distances
-    (the augmented product of nn_query_both). Every a and every b has a candidate."""
+    (as nn_query_both). Every a and every b has a candidate."""
     n_a, n_b = points_a.shape[0], points_b.shape[0]
     k_nn = min(k_nn, n_b)
-    aug_a, aug_b_t = _augmented(points_a, points_b)
     row_d, row_j = [], []
-    best = points_a.new_full((n_b,), float("inf"))
-    best_i = torch.zeros(n_b, dtype=torch.long, device=points_a.device)
-    chunk = chunk or _chunk(n_b)
-    for s in range(0, n_a, chunk):
-        D = aug_a[s:s + chunk] @ aug_b_t
+    col = _ColumnMinimum(n_b, points_a)
+    for s, D in _distance_blocks(points_a, points_b, chunk):
         d, j = torch.topk(D, k_nn, dim=1, largest=False)
         row_d.append(d), row_j.append(j)
-        v, i = D.min(0)
-        closer = v < best
-        best, best_i = torch.where(closer, v, best), torch.where(closer, i + s, best_i)
+        col.update(D, s)
     rows = torch.arange(n_a, device=points_a.device).repeat_interleave(k_nn)
     cols, d2 = torch.cat(row_j).reshape(-1), torch.cat(row_d).reshape(-1)
     all_b = torch.arange(n_b, device=points_a.device)
-    new = ~torch.isin(best_i * n_b + all_b, rows * n_b + cols)
-    return (torch.cat([rows, best_i[new]]), torch.cat([cols, all_b[new]]),
-            torch.cat([d2, best[new]]).clamp(min=0))
+    new = ~torch.isin(col.index * n_b + all_b, rows * n_b + cols)
+    return (torch.cat([rows, col.index[new]]), torch.cat([cols, all_b[new]]),
+            torch.cat([d2, col.value[new]]).clamp(min=0))
 
 
 def _scatter_lse(x: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
@@ -116,14 +121,15 @@ def sinkhorn_maps(points_a: torch.Tensor, points_b: torch.Tensor, mass_a: torch.
     nearest = d2.new_full((n_a,), float("inf")).scatter_reduce(0, rows, d2, "amin")
     eps = eps_scale * float(nearest.median()) + 1e-12
     cost = d2 / eps
-    log_a = torch.log(mass_a / mass_a.sum())
-    log_b = torch.log(mass_b / mass_b.sum())
+    # per entry, the log marginal of its column (row) less its cost: fixed over the iterations
+    bias_b = torch.log(mass_b / mass_b.sum())[cols] - cost
+    bias_a = torch.log(mass_a / mass_a.sum())[rows] - cost
     g = d2.new_zeros(n_b)
     for _ in range(iters):
-        f = -_scatter_lse(g[cols] - cost + log_b[cols], rows, n_a)
-        g = -_scatter_lse(f[rows] - cost + log_a[rows], cols, n_b)
-    p2p_ab = _scatter_argmax(g[cols] - cost + log_b[cols], rows, cols, n_a)
-    p2p_ba = _scatter_argmax(f[rows] - cost + log_a[rows], cols, rows, n_b)
+        f = -_scatter_lse(g[cols] + bias_b, rows, n_a)
+        g = -_scatter_lse(f[rows] + bias_a, cols, n_b)
+    p2p_ab = _scatter_argmax(g[cols] + bias_b, rows, cols, n_a)
+    p2p_ba = _scatter_argmax(f[rows] + bias_a, cols, rows, n_b)
     return p2p_ab, p2p_ba
 
 
