@@ -58,6 +58,32 @@ def progress(quiet):
                     console=con, disable=quiet or not con.is_terminal, transient=False)
 
 
+def gt_options(f):
+    """--gt-a, --gt-b, --gt identity and --geodesic, as `fmatch eval` and `fmatch view` take them."""
+    f = click.option("--geodesic", type=click.Choice(["dijkstra", "exact"]), default="dijkstra", show_default=True,
+                     help="Edge-graph Dijkstra (literature standard) or exact polyhedral geodesics (slow, cached).")(f)
+    f = click.option("--gt", "gt_kind", type=click.Choice(["identity"]), default=None,
+                     help="'identity': vertex i of A corresponds to vertex i of B (same vertex order).")(f)
+    f = click.option("--gt-b", type=click.Path(dir_okay=False),
+                     help="Ground truth on B: vertex list (line k <-> line k of --gt-a).")(f)
+    return click.option("--gt-a", type=click.Path(dir_okay=False),
+                        help="Ground truth on A: vertex list (.vts 1-based, .txt/.npy 0-based) or SHREC'16 .baryc_gt.")(f)
+
+
+def check_gt_options(gt_a, gt_b, gt_kind, required=True):
+    """The usage rules of the ground-truth options (a usage error, exit 2)."""
+    if gt_kind and (gt_a or gt_b):
+        raise click.UsageError("--gt identity excludes --gt-a/--gt-b")
+    if required and not gt_kind and not gt_a:
+        raise click.UsageError("ground truth needed: --gt-a/--gt-b, or --gt identity")
+    if gt_b and not gt_a:
+        raise click.UsageError("--gt-b needs --gt-a")
+    if gt_a and str(gt_a).lower().endswith(".baryc_gt") and gt_b:
+        raise click.UsageError("--gt-b is not used with a .baryc_gt ground truth on A")
+    if gt_a and not str(gt_a).lower().endswith(".baryc_gt") and not gt_b:
+        raise click.UsageError("--gt-b is needed with a vertex list on A")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="fmatch")
 def cli():
@@ -230,6 +256,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--partial/--full", "partial", default=None,
               help="A is a partial shape of B [default: detected: an open A with less than 90% of B's area].")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+@click.option("--view", "view_page", type=click.Path(dir_okay=False),
+              help="Also write an HTML page showing the match (see fmatch view).")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
 @click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
@@ -238,8 +266,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
-          cache_dir, device, quiet):
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json,
+          view_page, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
     import os
@@ -259,6 +287,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
+        if view_page:
+            raise click.UsageError("--view writes the page of one pair (for a batch: fmatch eval --view-dir)")
         if not out_dir:
             raise click.UsageError("--pairs needs --out-dir")
         todo = take_shard(resolve_pairs(pairs, data), shard)
@@ -289,12 +319,12 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     if os.path.splitext(out)[1].lower() not in (".txt", ".npy"):
         raise click.UsageError(f"-o {out}: use a .txt or .npy file")
     root, ext = os.path.splitext(out)
-    for p in (out, root + "_ba" + ext if both else None, fmap):
+    for p in (out, root + "_ba" + ext if both else None, fmap, view_page):
         if p:
             check_writable(p)  # before the work, and so that no output is left without the others
     matcher = Matcher(**kwargs)
     with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
-        res = matcher.match(meshes[0], meshes[1], both=both, partial=partial)
+        res = matcher.match(meshes[0], meshes[1], both=both or bool(view_page), partial=partial)
     write_map(out, res.p2p_ab)
     written = [out]
     if both:
@@ -313,6 +343,9 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
             np.save(buf, res.C_ba.astype(np.float32), allow_pickle=False)
             write_bytes_atomic(fmap, buf.getvalue())
         written.append(fmap)
+    if view_page:
+        _match_view(view_page, meshes, res)
+        written.append(view_page)
     summary = dict(a=meshes[0], b=meshes[1], outputs=written, seconds={k: round(v, 3) for k, v in res.seconds.items()},
                    **res.info)
     if as_json:
@@ -320,6 +353,17 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     elif not quiet:
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
                          f"{res.seconds['total']:.2f} s)")
+
+
+def _match_view(path, meshes, res):
+    """The page of `fmatch match --view`: the map just computed (and B -> A where it was)."""
+    from .evaluate import shape_stem
+    from .mesh import load_mesh
+    from .view import pair_page, write_page
+
+    ma, mb = load_mesh(meshes[0]), load_mesh(meshes[1])
+    write_page(path, pair_page(ma, mb, res.p2p_ab, res.p2p_ba, name_a=shape_stem(meshes[0]),
+                               name_b=shape_stem(meshes[1])))
 
 
 class _nullcontext:
@@ -332,13 +376,7 @@ class _nullcontext:
 
 @cli.command(name="eval")
 @click.argument("inputs", nargs=-1, type=click.Path(), metavar="[A B CORR]")
-@click.option("--gt-a", type=click.Path(dir_okay=False),
-              help="Ground truth on A: vertex list (.vts 1-based, .txt/.npy 0-based) or SHREC'16 .baryc_gt.")
-@click.option("--gt-b", type=click.Path(dir_okay=False), help="Ground truth on B: vertex list (line k <-> line k of --gt-a).")
-@click.option("--gt", "gt_kind", type=click.Choice(["identity"]), default=None,
-              help="'identity': vertex i of A corresponds to vertex i of B (same vertex order).")
-@click.option("--geodesic", type=click.Choice(["dijkstra", "exact"]), default="dijkstra", show_default=True,
-              help="Edge-graph Dijkstra (literature standard) or exact polyhedral geodesics (slow, cached).")
+@gt_options
 @click.option("--data", type=click.Path(file_okay=False), help="Dataset mode: folder with off/<name>.off and corres/<name>.vts.")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Dataset mode: file of 'nameA nameB' lines.")
 @click.option("--pred-dir", type=click.Path(file_okay=False),
@@ -346,8 +384,10 @@ class _nullcontext:
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False), help="Write per-pair results as CSV.")
 @click.option("--plot", type=click.Path(dir_okay=False), help="Write the PCK curve as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
+@click.option("--view-dir", type=click.Path(file_okay=False),
+              help="Dataset mode: write one HTML page per pair and index.html, the pairs sorted by error.")
 @common_options
-def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path, plot, as_json,
+def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path, plot, as_json, view_dir,
           cache_dir, device, quiet):
     """Mean geodesic error (x100, unit area), PCK and AUC of maps A -> B.
 
@@ -369,6 +409,10 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
         if p:
             check_writable(p)
     dataset = any(x is not None for x in (data, pairs, pred_dir))
+    if view_dir:
+        if not dataset:
+            raise click.UsageError("--view-dir is for dataset mode (one pair: fmatch view A B CORR -o PAGE.html)")
+        check_writable(view_dir, folder=True)
     if dataset:
         if inputs or gt_a or gt_b or gt_kind:
             raise click.UsageError("dataset mode (--data/--pairs/--pred-dir) takes no A B CORR or --gt options")
@@ -382,14 +426,7 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
     else:
         if len(inputs) != 3:
             raise click.UsageError("give A B CORR (or --data/--pairs/--pred-dir for a dataset)")
-        if gt_kind and (gt_a or gt_b):
-            raise click.UsageError("--gt identity excludes --gt-a/--gt-b")
-        if not gt_kind and not gt_a:
-            raise click.UsageError("ground truth needed: --gt-a/--gt-b, or --gt identity")
-        if gt_a and str(gt_a).lower().endswith(".baryc_gt") and gt_b:
-            raise click.UsageError("--gt-b is not used with a .baryc_gt ground truth on A")
-        if gt_a and not str(gt_a).lower().endswith(".baryc_gt") and not gt_b:
-            raise click.UsageError("--gt-b is needed with a vertex list on A")
+        check_gt_options(gt_a, gt_b, gt_kind)
         from .mesh import load_mesh
 
         path_a, path_b, corr = inputs
@@ -405,6 +442,8 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
             results = [ev.evaluate_pair(ma, mb, p2p, ga, gb, geo=geo, a_name=ev.shape_stem(path_a),
                                         b_name=ev.shape_stem(path_b))]
     summary = ev.summarise(results)
+    if view_dir:
+        _eval_view_dir(view_dir, data, results, pred_dir, quiet)
     if csv_path:
         ev.write_csv(csv_path, results)
     if plot and summary["n_evaluated"]:
@@ -430,6 +469,56 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
         click.echo(f"fmatch: error: ... and {len(failed) - 10} more failed pairs", err=True)
     if failed:
         sys.exit(5 if len(failed) < len(results) else 3)
+
+
+def _eval_view_dir(view_dir, data, results, pred_dir, quiet):
+    from .view import dataset_pages
+
+    with progress(quiet) as bar:
+        task = bar.add_task("pages", total=sum(r.ok for r in results), info="")
+        index = dataset_pages(data, results, pred_dir, view_dir,
+                              on_page=lambda r: bar.update(task, advance=1, info=f"{r.a} {r.b}"))
+    if not quiet:
+        click.echo(f"wrote {index}", err=True)
+
+
+@cli.command(name="view")
+@click.argument("path_a", metavar="A", type=click.Path())
+@click.argument("path_b", metavar="B", type=click.Path())
+@click.argument("corr", metavar="CORR", type=click.Path())
+@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Output page (.html).")
+@click.option("--map-ba", type=click.Path(dir_okay=False),
+              help="A map B -> A (one entry per vertex of B): clicking B then marks its match on A.")
+@gt_options
+@click.option("--max-vertices", default=None, type=click.IntRange(100),
+              help="Shapes over this many vertices are decimated for display [default: 50000].")
+@click.option("--error-max", default=None, type=click.FloatRange(min=0, min_open=True),
+              help="Top of the heat map's colour bar (error x100) [default: 10].")
+@click.option("--title", default=None, help="Page title [default: 'A -> B'].")
+@click.option("--quiet", "-q", is_flag=True, help="No warnings.")
+def view_cmd(path_a, path_b, corr, out, map_ba, gt_a, gt_b, gt_kind, geodesic, max_vertices, error_max, title,
+             quiet):
+    """Write one HTML page showing the map A -> B (opens offline in a browser).
+
+    Both shapes side by side with linked rotation, zoom and pan; B in the colours of
+    fmatch transfer and A coloured through the map, or a checkerboard carried the
+    same way; clicking a point of A marks its match on B. With ground truth
+    (--gt-a/--gt-b or --gt identity, as fmatch eval takes them) a heat map of the
+    geodesic error on A and its mean in the title.
+    """
+    from .view import DISPLAY_VERTICES, ERROR_MAX_X100, view_files
+
+    _state["quiet"] = quiet
+    if os.path.splitext(out)[1].lower() not in (".html", ".htm"):
+        raise click.UsageError(f"-o {out}: use an .html file")
+    check_gt_options(gt_a, gt_b, gt_kind, required=False)
+    info = view_files(path_a, path_b, corr, out, map_ba=map_ba, gt_a=gt_a, gt_b=gt_b,
+                      identity=gt_kind == "identity", geodesic=geodesic,
+                      limit=max_vertices or DISPLAY_VERTICES, title=title,
+                      vmax_x100=error_max or ERROR_MAX_X100)
+    for w in info["warnings"]:
+        _showwarning(w, None, None, None)
+    click.echo(out)
 
 
 @cli.command(name="transfer")

@@ -491,6 +491,15 @@ def shape_stem(path) -> str:
     return os.path.splitext(os.path.basename(os.fspath(path)))[0]
 
 
+def load_dataset_shape(data_dir, name):
+    """(Mesh, gt 0-based) of ``data_dir/off/<name>.off`` and ``data_dir/corres/<name>.vts``."""
+    from .io_maps import read_vertex_list
+    from .mesh import load_mesh
+
+    m = load_mesh(os.path.join(data_dir, "off", name + ".off"))
+    return m, read_vertex_list(os.path.join(data_dir, "corres", name + ".vts"), n_vertices=m.n_original)
+
+
 def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=None,
                      on_pair=None, on_progress=None) -> list:
     """Evaluate ``pred_dir/<a>__<b>.txt|.npy`` for each (a, b) of ``pairs``.
@@ -501,17 +510,14 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
     results come back in the order of ``pairs``. A missing or invalid prediction
     fails only its pair (``PairResult.error``). ``on_pair(result)`` after each pair.
     """
-    from .io_maps import find_prediction, read_map, read_vertex_list
-    from .mesh import load_mesh
+    from .io_maps import find_prediction, read_map
 
     shapes = {}
 
     def shape(name):
         if name not in shapes:
             try:
-                m = load_mesh(os.path.join(data_dir, "off", name + ".off"))
-                gt = read_vertex_list(os.path.join(data_dir, "corres", name + ".vts"), n_vertices=m.n_original)
-                shapes[name] = (m, gt, None)
+                shapes[name] = (*load_dataset_shape(data_dir, name), None)
             except InputError as exc:
                 shapes[name] = (None, None, str(exc))
         return shapes[name]
@@ -551,5 +557,5 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
 
 
 __all__ = ["GeodesicDistances", "PairResult", "auc", "edge_graph", "evaluate_dataset", "evaluate_pair",
-           "geodesic_errors", "load_ground_truth", "pck_curve", "plot_pck", "summarise", "surface_area",
+           "geodesic_errors", "load_dataset_shape", "load_ground_truth", "pck_curve", "plot_pck", "summarise", "surface_area",
            "write_csv"]
