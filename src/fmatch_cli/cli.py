@@ -318,6 +318,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
         raise click.UsageError("usage: fmatch match A B -o OUT (or --pairs FILE --out-dir DIR)")
     if os.path.splitext(out)[1].lower() not in (".txt", ".npy"):
         raise click.UsageError(f"-o {out}: use a .txt or .npy file")
+    if view_page and os.path.splitext(view_page)[1].lower() not in (".html", ".htm"):
+        raise click.UsageError(f"--view {view_page}: use an .html file")
     root, ext = os.path.splitext(out)
     for p in (out, root + "_ba" + ext if both else None, fmap, view_page):
         if p:
