@@ -26,7 +26,6 @@ from importlib import resources
 
 import numpy as np
 
-from .errors import InputError
 
 DISPLAY_VERTICES = 50_000    # per shape; above it the shape is decimated for display
 CHECKS = 14                  # checkerboard cells along B's longest principal axis
