@@ -3,8 +3,8 @@
     python bench/preprocess.py [--runs 3] [--k 200] [--source MESH] [--sizes 5k,50k,200k]
                                [--write BENCHMARKS.md]
 
-The meshes are made from the CC0 human (FMATCH_BENCH_MESH, default
-../shared/meshes-cc0/human/human_rest.obj next to the repository, 13k vertices):
+The meshes are made from the CC0 human (--source, or FMATCH_BENCH_MESH; default
+examples/meshes/full/human_rest.obj in the repository, 13k vertices):
 decimated with libigl to ~5k, midpoint-subdivided once (~53k) and twice (~214k), and
 written as OBJ to a temporary folder (never into the repository).
 
@@ -29,24 +29,23 @@ import tempfile
 import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_MESH = os.path.join(os.path.dirname(REPO), "shared", "meshes-cc0", "human", "human_rest.obj")
+DEFAULT_MESH = os.path.join(REPO, "examples", "meshes", "full", "human_rest.obj")
 TARGETS = {"5k": 3.0, "200k": 120.0}  # seconds
 MEM_TARGET_MB = 4096
 HIT_TARGET = 0.2
 
 
 NOTES = """\
-Why it is this fast (found with this benchmark): the first version took 24 s on the 13k mesh
-and about 5 minutes at 200k, nearly all in ARPACK (`eigsh`, shift-invert): with k = 200 it
-keeps 401 Lanczos vectors and re-orthogonalises each new one against all of them with BLAS2
-(matrix-vector) calls, memory-bound on a 200k x 401 basis; and scipy's default
-factorisation of W + sigma M used partial pivoting. Now the LU is SuperLU in symmetric mode
-without pivoting (W + sigma M is positive definite), and the eigenpairs come from a
-thick-restart block Lanczos (block 8, `spectral.block_lanczos`) whose orthogonalisation is
-BLAS3; it agrees with `eigsh` to 1e-9 in the eigenvalues. The remaining time is about 55 %
-triangular solves (~576 right-hand sides) and 40 % orthogonalisation. The Laplacian is built
-once (it was built twice), and edge/face de-duplication uses integer keys instead of
-`np.unique(axis=0)`. The 200k cache hit is dominated by parsing the 214k-vertex OBJ text.
+Where the time goes: nearly all of it is the 200 eigenpairs. They come from shift-invert
+Lanczos: W + sigma M is factored once by SuperLU in symmetric mode without pivoting (the
+matrix is positive definite, so pivoting only costs time), and a thick-restart block Lanczos
+(block 8, `spectral.block_lanczos`) orthogonalises with matrix-matrix (BLAS3) products; it
+agrees with scipy's `eigsh` to 1e-9 in the eigenvalues. `eigsh` with k = 200 keeps 401
+Lanczos vectors and re-orthogonalises each new one with matrix-vector products, memory-bound
+on an n x 401 basis: about 24 s on the 13k mesh and 5 minutes at 200k. Of the remaining time,
+about 55 % is triangular solves (~576 right-hand sides) and 40 % orthogonalisation. The
+Laplacian is built once, and edges and faces are de-duplicated with integer keys. The 200k
+cache hit is dominated by parsing the 214k-vertex OBJ text.
 """
 
 
@@ -171,7 +170,8 @@ def main():
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--k", type=int, default=200)
     ap.add_argument("--sizes", default="5k,50k,200k")
-    ap.add_argument("--source", default=os.environ.get("FMATCH_BENCH_MESH", DEFAULT_MESH))
+    ap.add_argument("--source", default=os.environ.get("FMATCH_BENCH_MESH", DEFAULT_MESH),
+                    help="mesh to decimate / subdivide [default: $FMATCH_BENCH_MESH or the 13k example]")
     ap.add_argument("--write", default=None, help="BENCHMARKS.md to update")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--cache", help=argparse.SUPPRESS)

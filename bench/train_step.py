@@ -24,7 +24,7 @@ from fmatch_cli.preprocess import load_shape  # noqa: E402
 
 def shapes(data):
     files = [os.path.join(data, "FAUST_r", "off", f"tr_reg_{i:03d}.off") for i in (0, 1)]
-    if not all(os.path.exists(f) for f in files):  # CC0 fallback: the 13k human, decimation-free
+    if not all(os.path.exists(f) for f in files):  # CC0 fallback: the 3k example humans
         here = os.path.join(os.path.dirname(__file__), "..", "examples", "meshes")
         files = [os.path.join(here, "human_rest_3k.obj"), os.path.join(here, "human_run01_3k.obj")]
     return files
@@ -32,7 +32,8 @@ def shapes(data):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", "../shared/data"))
+    ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")),
+                    help="benchmark data folder [default: $FMATCH_DATA]")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sample", type=int, default=1000)
     args = ap.parse_args()

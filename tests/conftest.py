@@ -1,7 +1,7 @@
 """Shared test fixtures: small generated meshes, the example meshes, mesh writers, the CLI.
 
-Everything here is fast and offline. Research data (FMATCH_DATA, default ../shared/data
-next to the repository) is only reached through the `fmatch_data` fixture, which skips
+Everything here is fast and offline. Research data (FMATCH_DATA; fallback: shared/data beside
+the repository) is only reached through the `fmatch_data` fixture, which skips
 the test where it is absent; never copy it into the repository.
 """
 from __future__ import annotations
@@ -161,7 +161,7 @@ def sphere_file(tmp_path, sphere):
 
 @pytest.fixture(scope="session")
 def fmatch_data():
-    """FMATCH_DATA (default ../shared/data next to the repo); skips the test where absent."""
+    """FMATCH_DATA (fallback: shared/data beside the repository); skips the test where absent."""
     path = os.environ.get("FMATCH_DATA") or os.path.join(os.path.dirname(REPO), "shared", "data")
     if not os.path.isdir(path):
         pytest.skip(f"benchmark data not found at {path} (set FMATCH_DATA)")

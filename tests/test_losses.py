@@ -4,7 +4,7 @@ import unittest
 import numpy as np
 import torch
 
-torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+torch.set_num_threads(1)  # more threads than free cores spin-wait
 import trimesh
 
 from fmatch_cli.losses import (bijectivity, contrastive, dense_pair_loss, orthogonality, pair_loss,

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 import trimesh
 
-torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+torch.set_num_threads(1)  # more threads than free cores spin-wait
 
 from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402

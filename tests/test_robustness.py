@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+torch.set_num_threads(1)  # more threads than free cores spin-wait
 import trimesh  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402

@@ -5,7 +5,7 @@ import unittest
 import numpy as np
 import torch
 
-torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+torch.set_num_threads(1)  # more threads than free cores spin-wait
 
 from fmatch_cli.maps import fmap_to_p2p, nn_query, p2p_to_fmap
 from fmatch_cli.nn.fmap_solver import RegularizedFMSolver, _RowSolve, resolvent_mask, safe_pow

@@ -9,7 +9,7 @@ import unittest
 import numpy as np
 import torch
 
-torch.set_num_threads(1)  # two threads spin-wait on 2-core machines
+torch.set_num_threads(1)  # more threads than free cores spin-wait
 import trimesh
 
 from fmatch_cli.checkpoint import load_model, read_checkpoint
