@@ -3,7 +3,7 @@
     python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15,30] [--train-steps 3]
 
 Meshes: ~5k is FAUST_r tr_reg_080 -> 085 (or the 3k CC0 examples without the data); ~50k and
-~200k are the CC0 MakeHuman body (examples/meshes/full, 13k vertices) Loop-subdivided once and twice, rest -> run pose. Each measurement runs the real
+~200k are the CC0 MakeHuman body (examples/meshes/full, 13k vertices) midpoint-subdivided once and twice, rest -> run pose. Each measurement runs the real
 `fmatch` command in a fresh process; the table gives median wall seconds over --repeats runs and
 the peak resident memory of that process. The training step (the shipped model's architecture,
 sampled losses, backward, Adam, on the pair) runs in a fresh process too: the median of
