@@ -35,6 +35,19 @@ def command_lines(markdown: str) -> list[tuple[str, list[str]]]:
     return out
 
 
+def bullet_options(markdown: str) -> list[tuple[str, list[str]]]:
+    """(command, options) for each bullet of the Commands section that starts with `CMD`: the
+    options quoted in backticks in that bullet."""
+    body = section(markdown, "Commands")
+    out = []
+    for bullet in re.split(r"^- ", body, flags=re.M)[1:]:
+        m = re.match(r"`([a-z]+)`", bullet)
+        if m:
+            quoted = re.findall(r"`(--?[A-Za-z][\w-]*)", bullet)
+            out.append((m.group(1), quoted))
+    return out
+
+
 def help_options(command: str) -> set[str] | None:
     """Options `fmatch COMMAND --help` lists, or None when the command does not exist."""
     code, out, _ = run_cli(command, "--help")
@@ -53,7 +66,7 @@ def subcommands() -> list[str]:
 def mismatches(markdown: str) -> list[str]:
     """Every README command or option the CLI does not have, as readable lines."""
     bad, known = [], {}
-    for command, options in command_lines(markdown):
+    for command, options in command_lines(markdown) + bullet_options(markdown):
         if command not in known:
             known[command] = help_options(command)
         if known[command] is None:
@@ -81,10 +94,13 @@ def test_every_cli_command_is_in_the_readme():
 
 def test_checker_catches_a_wrong_option_and_command():
     text = ("## Commands\n\n    fmatch match A B -o corr.txt --no-such-option 3   # comment --ignored\n"
-            "    fmatch nosuchcommand A\n\n## Next\n\n    fmatch match A B --bogus-after-section\n")
+            "    fmatch nosuchcommand A\n\n- `train` on the shapes `--split` lists, `--not-an-option`\n\n"
+            "## Next\n\n    fmatch match A B --bogus-after-section\n")
     assert mismatches(text) == ["fmatch match --no-such-option: not in --help",
-                                "fmatch nosuchcommand: no such command"]
-    assert mismatches(text.replace(" --no-such-option 3", " --tta 3")) == ["fmatch nosuchcommand: no such command"]
+                                "fmatch nosuchcommand: no such command",
+                                "fmatch train --not-an-option: not in --help"]
+    fixed = text.replace(" --no-such-option 3", " --tta 3").replace(", `--not-an-option`", "")
+    assert mismatches(fixed) == ["fmatch nosuchcommand: no such command"]
 
 
 def markdown_files():
