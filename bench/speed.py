@@ -136,7 +136,7 @@ def main():
     ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
     ap.add_argument("--train-max-vertices", type=int, default=60000,
                     help="no training step above this size (its autograd memory grows ~150 KB per vertex: "
-                         "7.3 GB at 50k, so ~30 GB at 200k, more than these machines have)")
+                         "7.3 GB at 50k, so ~30 GB at 200k)")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the section from speed.json")
     args = ap.parse_args()
     fm = [sys.executable, "-m", "fmatch_cli.cli"]
