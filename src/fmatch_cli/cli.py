@@ -29,24 +29,38 @@ def _showwarning(message, category, filename, lineno, file=None, line=None):
         click.echo(f"fmatch: warning: {message}", err=True)
 
 
-def common_options(f):
-    """--cache-dir, --device, --quiet, shared by the subcommands."""
+def common_options(cache: bool = True, device: bool = True):
+    """The shared options, each only where the command uses it: --quiet everywhere; --cache-dir
+    and --no-cache where spectra (or exact geodesics) are cached; --device where a network runs.
+    The wrapped function gets cache_dir (None with --no-cache), quiet and, with device, device."""
 
-    @click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
-                  help="Spectral cache folder [default: $FMATCH_CACHE or ~/.cache/fmatch].")
-    @click.option("--no-cache", is_flag=True, help="Do not read or write the spectral cache.")
-    @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
-                  help="Where the network runs.")
-    @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings.")
-    @functools.wraps(f)
-    def wrapper(*args, cache_dir, no_cache, device, quiet, **kw):
-        from .cache import default_cache_dir
+    def decorate(f):
+        @functools.wraps(f)
+        def wrapper(*args, quiet, **kw):
+            from .cache import default_cache_dir
 
-        _state["quiet"] = quiet
-        cache = None if no_cache else (cache_dir or default_cache_dir())
-        return f(*args, cache_dir=cache, device=device, quiet=quiet, **kw)
+            _state["quiet"] = quiet
+            if cache:
+                cache_dir, no_cache = kw.pop("cache_dir"), kw.pop("no_cache")
+                kw["cache_dir"] = None if no_cache else (cache_dir or default_cache_dir())
+            return f(*args, quiet=quiet, **kw)
 
-    return wrapper
+        w = click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings.")(wrapper)
+        if device:
+            w = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                             show_default=True, help="Where the network runs (auto: cuda when available).")(w)
+        if cache:
+            w = click.option("--no-cache", is_flag=True, help="Do not read or write the cache.")(w)
+            w = click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
+                             help="Cache folder [default: $FMATCH_CACHE or ~/.cache/fmatch].")(w)
+        return w
+
+    return decorate
+
+
+def _deprecated(old: str, new: str) -> None:
+    """The warning for an option kept under its old name (silenced by --quiet, as all warnings)."""
+    _showwarning(f"{old} is deprecated; use {new}", DeprecationWarning, None, None)
 
 
 def progress(quiet):
@@ -74,8 +88,8 @@ def cli():
               help="Number of Laplace-Beltrami eigenfunctions.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Parallel worker processes.")
-@common_options
-def preprocess(paths, k, jobs, cache_dir, device, quiet):
+@common_options(device=False)
+def preprocess(paths, k, jobs, cache_dir, quiet):
     """Compute and cache the spectral data of meshes (files or folders).
 
     The result table goes to stdout; progress (on a terminal), warnings and one
@@ -123,31 +137,45 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
 
 
 @cli.command()
-@click.option("--data", required=True, type=click.Path(), help="Folder of training meshes (or a dataset with off/).")
-@click.option("--split", type=click.Path(), default=None, help="File listing the shape names to train on.")
-@click.option("--steps", default=5000, show_default=True, type=click.IntRange(1), help="Training steps (pairs).")
-@click.option("--out", "out", default="fmatch_model.pt", show_default=True, type=click.Path(), help="Checkpoint file.")
-@click.option("--resume", is_flag=True, help="Continue exactly from --out.")
+@click.option("--data", required=True, type=click.Path(),
+              help="Folder of training meshes (or a dataset with off/). Without --split, its train.txt "
+                   "is the split when there is one; otherwise every mesh is used (with a warning).")
+@click.option("--split", type=click.Path(), default=None,
+              help="File listing the shape names (file stems) to train on, one per line "
+                   "[default: DATA/train.txt where it exists].")
+@click.option("--steps", default=5000, show_default=True, type=click.IntRange(1),
+              help="Training steps (one random pair each); also the length of the cosine schedule.")
+@click.option("--out", "-o", "out", default="fmatch_model.pt", show_default=True, type=click.Path(dir_okay=False),
+              help="Checkpoint file (written every --checkpoint-every seconds and at the end).")
+@click.option("--resume", is_flag=True,
+              help="Continue exactly from --out (model, optimiser, schedule, random state) when it exists.")
 @click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
-              help="Start from this checkpoint's weights (fresh optimiser and schedule; ignored by --resume "
-                   "once --out exists).")
-@click.option("--seed", default=0, show_default=True, type=int)
-@click.option("--input", "input_type", type=click.Choice(["wks", "xyz"]), default="wks", show_default=True)
-@click.option("--k", "k", default=200, show_default=True, type=click.IntRange(8, 2000))
-@click.option("--lr", default=1e-3, show_default=True, type=float)
-@click.option("--sample", default=1000, show_default=True, type=click.IntRange(16),
-              help="Vertices per shape on which the soft maps are formed.")
-@click.option("--w-bij", default=1.0, show_default=True, type=float)
-@click.option("--w-orth", default=1.0, show_default=True, type=float)
-@click.option("--w-couple", default=1.0, show_default=True, type=float)
-@click.option("--w-contrast", default=10.0, show_default=True, type=float)
+              help="Start from this checkpoint's weights (fresh optimiser and schedule). With --resume and "
+                   "an existing --out the run resumes instead, with a warning.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the weights and of the pair order.")
+@click.option("--input", "input_type", type=click.Choice(["wks", "xyz"]), default="wks", show_default=True,
+              help="Network input: wave kernel signature (rigid- and pose-invariant) or coordinates "
+                   "(with random rotation and scaling).")
+@click.option("--k", "k", default=200, show_default=True, type=click.IntRange(8, 2000),
+              help="Laplace-Beltrami eigenfunctions of each shape (functional map size).")
+@click.option("--lr", default=1e-3, show_default=True, type=float,
+              help="Adam learning rate at the start of the cosine decay (to 1e-4).")
+@click.option("--sample", default=800, show_default=True, type=click.IntRange(16),
+              help="Vertices per shape on which the soft maps are formed (drawn by leverage).")
+@click.option("--w-bij", default=1.0, show_default=True, type=float, help="Weight of the bijectivity loss.")
+@click.option("--w-orth", default=1.0, show_default=True, type=float, help="Weight of the orthogonality loss.")
+@click.option("--w-couple", default=1.0, show_default=True, type=float,
+              help="Weight of the coupling loss (functional maps against the soft point maps).")
+@click.option("--w-contrast", default=10.0, show_default=True, type=float,
+              help="Weight of the vertex-wise contrastive loss.")
 @click.option("--w-dirichlet", default=0.0, show_default=True, type=float,
               help="Dirichlet smoothness of the soft map (URSSM uses it for non-isometric data).")
-@click.option("--checkpoint-every", default=300.0, show_default=True, type=float, help="Seconds between checkpoints.")
+@click.option("--checkpoint-every", default=300.0, show_default=True, type=click.FloatRange(0),
+              help="Seconds between checkpoints.")
 @click.option("--val-pairs", type=click.Path(dir_okay=False), default=None,
               help="'A B' shape names with ground truth in DATA/corres/*.vts: report their error while training and keep the best checkpoint as OUT.best.pt.")
 @click.option("--val-every", default=500, show_default=True, type=click.IntRange(1), help="Steps between validations.")
-@common_options
+@common_options()
 def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
           w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
@@ -155,19 +183,31 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 
     import torch
 
-    from .train import Trainer, TrainConfig, Validator, select_device, training_files, validation_pairs
+    from .train import Trainer, TrainConfig, Validator, find_split, select_device, training_files, validation_pairs
 
     torch.set_num_threads(1)
     from .io_maps import check_writable
 
+    if val_pairs is None and "--val-every" in _given_options(click.get_current_context()):
+        raise click.UsageError("--val-every needs --val-pairs")
     check_writable(out)  # before the training, not after it
+    if init and resume and os.path.exists(out):
+        _showwarning(f"--init {init} is ignored: --resume continues from {out}, which exists", None, None, None)
+    if split is None:
+        split = find_split(data)
+        if split is None:
+            _showwarning(f"{data} has no split file (train.txt) and no --split was given: training on every "
+                         "mesh found, test shapes included; give --split to hold shapes out", None, None, None)
+        else:
+            _console().print(f"split: {split} (the data set's own; --split to choose another)")
     files = training_files(data, split)
     cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
                       checkpoint_every=checkpoint_every)
     con = _console()
-    con.print(f"training on {len(files)} shapes, {steps} steps -> {out}")
+    names = [os.path.splitext(os.path.basename(f))[0] for f in files]
+    con.print(f"training on {len(files)} shapes ({names[0]} ... {names[-1]}), {steps} steps -> {out}")
     with progress(quiet) as bar:
         task = bar.add_task("train", total=steps, info="")
         t0 = [None]
@@ -225,11 +265,16 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--nearest", is_flag=True,
               help="End the both-ways refinement with nearest neighbours instead of the transport plan "
                    "(faster; see README, 'How it works').")
-@click.option("--both", is_flag=True, help="Also write B -> A (next to OUT, suffix _ba).")
-@click.option("--fmap", type=click.Path(dir_okay=False), help="Save the k x k functional map C_ba (.npy or .txt).")
+@click.option("--write-ba", "both", is_flag=True,
+              help="Also write the map B -> A: next to OUT with the suffix _ba (batch: <B>__<A> in OUT_DIR).")
+@click.option("--both", "both_old", is_flag=True, hidden=True, help="Deprecated name of --write-ba.")
+@click.option("--fmap", type=click.Path(dir_okay=False),
+              help="Save the k x k functional map C_ba (.npy or .txt); single pair only.")
 @click.option("--partial/--full", "partial", default=None,
-              help="A is a partial shape of B [default: detected: an open A with less than 90% of B's area].")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+              help="A is a partial shape of B, or not, for every pair [default: detected per pair: an open A "
+                   "with less than 90% of B's area].")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print a JSON summary on stdout (batch: of the whole batch).")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
 @click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
@@ -237,8 +282,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
               help="Batch: output file type.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
-@common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+@common_options()
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, both_old, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -253,6 +298,17 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     from .train import select_device
 
     torch.set_num_threads(1)
+    if both_old:
+        _deprecated("--both", "--write-ba")
+        both = True
+    given = _given_options(click.get_current_context())
+    if method == "zoomout":
+        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight") if o in given]
+        if network_only:
+            raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
+    batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
+    if not pairs and batch_only:
+        raise click.UsageError(f"{', '.join(batch_only)}: batch options, used only with --pairs")
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
                   refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest)
@@ -261,6 +317,11 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
         if not out_dir:
             raise click.UsageError("--pairs needs --out-dir")
+        if fmap:
+            raise click.UsageError("--fmap names one file: single pair only (not with --pairs)")
+        import time
+
+        t0 = time.perf_counter()
         todo = take_shard(resolve_pairs(pairs, data), shard)
         check_writable(out_dir, folder=True)
         jobs_ = batch_jobs(todo, out_dir, "." + fmt, both)
@@ -277,9 +338,17 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
                     failed.append((idx, err))
                 bar.update(task, advance=1, info=f"{sec:.1f} s" + (" [red]failed[/red]" if err else ""))
 
-            run_batch(jobs_, kwargs, jobs, on_done=done)
+            run_batch(jobs_, kwargs, jobs, on_done=done, partial=partial)
         for idx, err in sorted(failed):
             click.echo(f"fmatch: error: pair {idx + 1} ({todo[idx][0]} {todo[idx][1]}): {err}", err=True)
+        if as_json:
+            bad = {idx for idx, _ in failed}
+            click.echo(json.dumps(dict(
+                pairs=len(todo), already_done=len(todo) - len(jobs_), matched=len(jobs_) - len(failed),
+                failed=[dict(a=todo[i][0], b=todo[i][1], error=e) for i, e in sorted(failed)],
+                outputs=[p for j in jobs_ if j[0] not in bad for p in j[3:] if p],
+                partial="detected" if partial is None else partial, seconds=round(time.perf_counter() - t0, 3)),
+                indent=2))
         if failed:
             click.echo(f"fmatch: {len(failed)} of {len(jobs_)} pairs failed", err=True)
             sys.exit(5)
@@ -322,6 +391,14 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
                          f"{res.seconds['total']:.2f} s)")
 
 
+def _given_options(ctx) -> set:
+    """The options given on the command line (not left at their defaults), as '--name'."""
+    from click.core import ParameterSource
+
+    return {p.opts[0] if p.opts[0].startswith("--") else p.opts[-1] for p in ctx.command.params
+            if isinstance(p, click.Option) and ctx.get_parameter_source(p.name) == ParameterSource.COMMANDLINE}
+
+
 class _nullcontext:
     def __enter__(self):
         return self
@@ -346,9 +423,9 @@ class _nullcontext:
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False), help="Write per-pair results as CSV.")
 @click.option("--plot", type=click.Path(dir_okay=False), help="Write the PCK curve as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
-@common_options
+@common_options(device=False)
 def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path, plot, as_json,
-          cache_dir, device, quiet):
+          cache_dir, quiet):
     """Mean geodesic error (x100, unit area), PCK and AUC of maps A -> B.
 
     \b
@@ -436,22 +513,31 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
 @click.argument("path_a", metavar="A", type=click.Path())
 @click.argument("path_b", metavar="B", type=click.Path())
 @click.argument("corr", metavar="CORR", type=click.Path())
-@click.option("--out-dir", "-o", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("--out-dir", type=click.Path(file_okay=False), help="Output folder (created if needed)  [required].")
+@click.option("-o", "--out", "out_old", type=click.Path(file_okay=False), hidden=True,
+              help="Deprecated name of --out-dir.")
 @click.option("--scalar", type=click.Path(dir_okay=False), help="One float per vertex of B (colormap) to transfer.")
 @click.option("--labels", type=click.Path(dir_okay=False), help="One integer label per vertex of B to transfer.")
 @click.option("--cmap", default="viridis", show_default=True, help="Matplotlib colormap for --scalar.")
 @click.option("--png", is_flag=True, help="Also write pair.png, a render of A and B side by side.")
-@click.option("--quiet", "-q", is_flag=True, help="No warnings.")
-def transfer_cmd(path_a, path_b, corr, out_dir, scalar, labels, cmap, png, quiet):
+@common_options(cache=False, device=False)
+def transfer_cmd(path_a, path_b, corr, out_dir, out_old, scalar, labels, cmap, png, quiet):
     """Colour B and carry its colours to A through the map A -> B (coloured PLYs, optional PNG).
 
     Writes OUT_DIR/b_<B>.ply (reference colours, or --scalar/--labels) and
     OUT_DIR/a_<A>.ply (vertex i of A takes the colour of vertex CORR[i] of B).
+    Reads no spectra and runs no network: no --cache-dir or --device.
     """
     from .io_maps import check_writable
     from .transfer import transfer as run_transfer
 
-    _state["quiet"] = quiet
+    if out_old is not None:
+        if out_dir is not None:
+            raise click.UsageError("give --out-dir only (-o/--out is its deprecated name)")
+        _deprecated("-o/--out (a folder here, a file in the other commands)", "--out-dir")
+        out_dir = out_old
+    if out_dir is None:
+        raise click.UsageError("Missing option '--out-dir'.")
     if scalar and labels:
         raise click.UsageError("--scalar and --labels exclude each other")
     import matplotlib

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
+from .mesh import face_areas
 
 N_PCK_STEPS = 40
 PCK_MAX = 0.1
@@ -32,22 +33,15 @@ _KEEP_BYTES = 1 << 30       # rows kept in memory for reuse across pairs (float3
 # ----------------------------------------------------------------------------- geometry
 
 
-def surface_area(verts, faces) -> float:
-    v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
-                                      axis=1).sum())
-
-
 def edge_graph(verts, faces):
     """Symmetric sparse (n, n) CSR matrix of the mesh edges weighted by Euclidean length."""
     import scipy.sparse as sp
 
+    from .mesh import unique_edges
+
     v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
     n = len(v)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
+    e = unique_edges(np.asarray(faces, dtype=np.int64), n)[0]
     e = e[e[:, 0] != e[:, 1]]
     w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
     # csgraph may drop explicit zeros: keep coincident vertices connected.
@@ -94,7 +88,7 @@ class GeodesicDistances:
         self._src = np.zeros(0, np.int64)           # sorted sources with stored rows
         self._rows = np.zeros((0, self.n), np.float32)
         self._disk_loaded = False
-        self.area = surface_area(self.verts, self.faces)
+        self.area = float(face_areas(self.verts, self.faces).sum())
 
     # -- computing rows
 
@@ -423,7 +417,7 @@ def raw_triangles(path) -> np.ndarray:
     elif ext == ".obj":
         _, polys = meshmod.read_obj(path)
     else:
-        _, polys = meshmod.read_with_trimesh(path)
+        _, polys = meshmod.read_ply(path) if ext == ".ply" else meshmod.read_stl(path)
     polys = list(polys)
     if not polys or any(len(p) != 3 for p in polys):
         raise InputError(f"{path}: .baryc_gt ground truth needs a triangle mesh (face indices refer to it)")
@@ -551,5 +545,5 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
 
 
 __all__ = ["GeodesicDistances", "PairResult", "auc", "edge_graph", "evaluate_dataset", "evaluate_pair",
-           "geodesic_errors", "load_ground_truth", "pck_curve", "plot_pck", "summarise", "surface_area",
+           "geodesic_errors", "load_ground_truth", "pck_curve", "plot_pck", "summarise",
            "write_csv"]

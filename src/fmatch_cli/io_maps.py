@@ -156,12 +156,17 @@ def _fail(path, msg):
     raise InputError(f"{path}: {msg}")
 
 
-def _read_text(path) -> str:
-    with reading(path):
+def read_text(path, kind: str = "file", binary: str = "binary data in a text file (a .npy file needs the "
+              ".npy extension)", nonempty: bool = False) -> str:
+    """The text of a file (UTF-8, bad bytes replaced); a one-line InputError when it cannot be
+    read, holds NUL bytes (message `binary`) or, with nonempty, holds only white space."""
+    with reading(path, kind):
         with open(path, "rb") as fh:
             data = fh.read()
-    if b"\x00" in data[:4096]:
-        _fail(path, "binary data in a text file (a .npy file needs the .npy extension)")
+    if nonempty and not data.strip():
+        _fail(path, "file is empty")
+    if b"\x00" in data:
+        _fail(path, binary)
     return data.decode("utf-8", errors="replace")
 
 
@@ -281,7 +286,7 @@ def _read_column(path, what, integer):
             _fail(path, f"expected numbers, got dtype {arr.dtype}")
         arr = arr.astype(np.float64)
     else:
-        toks, lines = _rows(path, _read_text(path), 1, what)
+        toks, lines = _rows(path, read_text(path), 1, what)
         arr = _to_float(path, toks, lines)
 
         def where(k):
@@ -366,7 +371,7 @@ def read_vertex_list(path, n_vertices: int | None = None, one_based: bool | None
 def read_baryc_gt(path, n_partial: int | None = None, n_faces_full: int | None = None):
     """Read a SHREC'16 ``.baryc_gt``: returns (face 0-based (n,), weights (n, 3))."""
     path = os.fspath(path)
-    toks, lines = _rows(path, _read_text(path), 4, "rows")
+    toks, lines = _rows(path, read_text(path), 4, "rows")
     arr = _to_float(path, toks, lines)
 
     def where(k):
@@ -412,7 +417,7 @@ def read_labels(path, n_vertices: int | None = None, of: str = "the mesh") -> np
 def read_pairs(path) -> list:
     """Pairs file: one ``nameA nameB`` per line (whitespace separated, ``#`` comments)."""
     path = os.fspath(path)
-    toks, lines = _rows(path, _read_text(path), 2, "pairs")
+    toks, lines = _rows(path, read_text(path), 2, "pairs")
     out = []
     for (a, b), no in zip(toks, lines):
         if PAIR_SEPARATOR in a or PAIR_SEPARATOR in b or os.sep in a or os.sep in b:

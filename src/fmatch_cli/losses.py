@@ -39,12 +39,10 @@ def bijectivity(C_xy, C_yx):
     return frob2(C_xy @ C_yx - I) + frob2(C_yx @ C_xy - I)
 
 
-def orthogonality(C_xy, C_yx, diag_x=None, diag_y=None):
-    """||C^T C - I||^2 in both directions; ``diag_*`` replaces I for partial shapes."""
+def orthogonality(C_xy, C_yx):
+    """||C^T C - I||^2 in both directions (a partial shape's target is in pair_loss)."""
     I = torch.eye(C_xy.shape[0], dtype=C_xy.dtype, device=C_xy.device)
-    Dx = I if diag_x is None else torch.diag(diag_x)
-    Dy = I if diag_y is None else torch.diag(diag_y)
-    return frob2(C_xy.T @ C_xy - Dx) + frob2(C_yx.T @ C_yx - Dy)
+    return frob2(C_xy.T @ C_xy - I) + frob2(C_yx.T @ C_yx - I)
 
 
 def soft_map(F_a: torch.Tensor, F_b: torch.Tensor, tau: float = TAU,

@@ -214,8 +214,9 @@ def search(query, base, faces_b=None, max_targets: int = MAX_TARGETS, nbrs=None)
 
 def neighbours(faces, n: int) -> torch.Tensor:
     """(n, 1 + max_degree): each vertex itself, then its neighbours (padded with itself)."""
-    f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
-    e = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    from .mesh import unique_edges
+
+    e = torch.as_tensor(unique_edges(np.asarray(faces, dtype=np.int64), n)[0])
     key = torch.unique(torch.cat([e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0]]))  # sorted, as (i, j)
     e = torch.stack([key // n, key % n], 1)
     deg = torch.bincount(e[:, 0], minlength=n)

@@ -211,15 +211,16 @@ class Matcher:
             raise FmatchError(f"unknown method '{method}' (network, zoomout)")
 
     def _shape(self, path):
+        """(mesh, ops, area): the area in the file's units (see mesh_area)."""
         mesh, shape, _ = load_shape(path, self.k, self.cache_dir)
-        return mesh, ShapeOps.from_shape(shape, self.device)
+        return mesh, ShapeOps.from_shape(shape, self.device), mesh_area(mesh, shape.scale)
 
     def match(self, path_a, path_b, both: bool = False, partial: bool | None = None) -> MatchResult:
         t = {"start": time.perf_counter()}
-        mesh_a, ops_a = self._shape(path_a)
-        mesh_b, ops_b = self._shape(path_b)
+        mesh_a, ops_a, area_a = self._shape(path_a)
+        mesh_b, ops_b, area_b = self._shape(path_b)
         t["preprocess"] = time.perf_counter()
-        area_ratio = float(mesh_area(mesh_a) / max(mesh_area(mesh_b), 1e-30))
+        area_ratio = float(area_a / max(area_b, 1e-30))
         if partial is None:
             partial = looks_partial(mesh_a, area_ratio)
         info = dict(vertices_a=mesh_a.n_original, vertices_b=mesh_b.n_original, method=self.method,
@@ -272,11 +273,20 @@ def looks_partial(mesh_a, area_ratio: float) -> bool:
     return area_ratio < 0.9 and (mesh_a.is_point_cloud or mesh_a.open_surface)
 
 
-def mesh_area(mesh) -> float:
-    """Surface area of a mesh (for a point cloud, its vertex count as a stand-in)."""
-    from .evaluate import surface_area
+def mesh_area(mesh, scale: float | None = None) -> float:
+    """Surface area in the file's units: the triangles' area for a mesh; for a point cloud the
+    total lumped mass of its point-cloud Laplacian (robust-laplacian's tangent Delaunay
+    triangles, an estimate of the area the points sample), so that a point cloud and a mesh
+    compare. scale: the spectral unit-area scale of the shape (SpectralShape.scale, whose
+    square is 1 / that mass), which saves building the Laplacian again."""
+    from .mesh import face_areas
+    from .spectral import laplacian
 
-    return float(len(mesh.vertices)) if len(mesh.faces) == 0 else surface_area(mesh.vertices, mesh.faces)
+    if not mesh.is_point_cloud:
+        return float(face_areas(mesh.vertices, mesh.faces).sum())
+    if scale is not None:
+        return float(1.0 / scale ** 2)
+    return float(laplacian(mesh.vertices, mesh.faces)[1].sum())
 
 
 # ----------------------------------------------------------------------------- batch
@@ -285,10 +295,10 @@ def mesh_area(mesh) -> float:
 def resolve_pairs(pairs_path: str, data: str | None = None) -> list[tuple[str, str]]:
     """Pairs file lines 'A B': mesh paths (relative to the current folder or to the pairs
     file), or shape names looked up as DATA/off/<name>.off or DATA/<name>.<ext>."""
-    from .io_maps import _read_text, _rows
+    from .io_maps import _rows, read_text
     from .mesh import MESH_EXTENSIONS
 
-    toks, _ = _rows(pairs_path, _read_text(pairs_path), 2, "pairs")
+    toks, _ = _rows(pairs_path, read_text(pairs_path), 2, "pairs")
     base = os.path.dirname(os.path.abspath(pairs_path))
 
     def find(name):
@@ -319,16 +329,16 @@ def shard(items: list, spec: str | None) -> list:
 _worker = {}
 
 
-def _init_worker(kwargs):
+def _init_worker(kwargs, partial=None):
     torch.set_num_threads(1)
-    _worker["m"] = Matcher(**kwargs)
+    _worker["m"], _worker["partial"] = Matcher(**kwargs), partial
 
 
-def _init_pool_worker(kwargs):
+def _init_pool_worker(kwargs, partial=None):
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (see run_batch)
-    _init_worker(kwargs)
+    _init_worker(kwargs, partial)
 
 
 def _run_pair(job):
@@ -338,7 +348,7 @@ def _run_pair(job):
     idx, a, b, out, out_ba = job
     t0 = time.perf_counter()
     try:
-        res = _worker["m"].match(a, b, both=out_ba is not None)
+        res = _worker["m"].match(a, b, both=out_ba is not None, partial=_worker.get("partial"))
         write_map(out, res.p2p_ab)
         if out_ba is not None:
             write_map(out_ba, res.p2p_ba)
@@ -350,24 +360,39 @@ def _run_pair(job):
 
 
 def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
-    """(index, a, b, out path, out path of B -> A or None) for the pairs whose outputs are missing."""
+    """(index, a, b, out path, out path of B -> A or None) for the pairs whose outputs are missing.
+
+    Outputs are named from the file stems (<A>__<B>); two pairs whose different files would
+    write one output (folders with the same file names) are an InputError, before any work."""
+    from .errors import InputError
     from .io_maps import pair_output_name
 
-    jobs = []
+    jobs, writer = [], {}
     for i, (a, b) in enumerate(pairs):
         out = os.path.join(out_dir, pair_output_name(a, b, ext))
         out_ba = os.path.join(out_dir, pair_output_name(b, a, ext)) if both else None
-        if os.path.exists(out) and (out_ba is None or os.path.exists(out_ba)):
-            continue
+        repeat = out in writer and (out_ba is None or out_ba in writer)
+        for path, src in ((out, (a, b)), (out_ba, (b, a))):
+            if path is None:
+                continue
+            src = tuple(os.path.abspath(x) for x in src)
+            if writer.setdefault(path, (i, src))[1] != src:
+                j, other = writer[path]
+                raise InputError(f"pairs {j + 1} and {i + 1} would both write {os.path.basename(path)} "
+                                 f"({other[0]} -> {other[1]}, {src[0]} -> {src[1]}): outputs are named "
+                                 "from the file names, so give the meshes distinct names")
+        if repeat or (os.path.exists(out) and (out_ba is None or os.path.exists(out_ba))):
+            continue  # a pair listed again, or done before
         jobs.append((i, a, b, out, out_ba))
     return jobs
 
 
-def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None) -> list[tuple]:
-    """Run jobs with one model load per process; returns [(index, error, seconds)]."""
+def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None, partial: bool | None = None) -> list[tuple]:
+    """Run jobs with one model load per process; returns [(index, error, seconds)]. partial:
+    Matcher.match's partial for every pair (None: detected per pair)."""
     results = []
     if n_jobs <= 1:
-        _init_worker(matcher_kwargs)
+        _init_worker(matcher_kwargs, partial)
         for job in jobs:
             results.append(_run_pair(job))
             if on_done:
@@ -375,7 +400,8 @@ def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None) -> list
         return results
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    ex = ProcessPoolExecutor(max_workers=n_jobs, initializer=_init_pool_worker, initargs=(matcher_kwargs,))
+    ex = ProcessPoolExecutor(max_workers=n_jobs, initializer=_init_pool_worker,
+                             initargs=(matcher_kwargs, partial))
     try:
         futs = [ex.submit(_run_pair, j) for j in jobs]
         for f in as_completed(futs):

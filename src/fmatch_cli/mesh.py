@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError, reading
+from .io_maps import read_text
 
 MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
 
@@ -90,10 +91,7 @@ def _read_bytes(path) -> bytes:
 
 
 def _read_text(path) -> str:
-    data = _read_bytes(path)
-    if b"\x00" in data:
-        _fail(path, "not a text mesh file (binary data)")
-    return data.decode("utf-8", errors="replace")
+    return read_text(path, "mesh file", "not a text mesh file (binary data)", nonempty=True)
 
 
 def _floats(path, tokens, what):
@@ -538,15 +536,12 @@ def _weld(path, corners):
     return corners[first[order]], rank[inv.reshape(-1)].reshape(-1, 3)
 
 
-def read_with_trimesh(path):
-    """Kept for compatibility: PLY and STL now use our own strict readers."""
-    return read_ply(path) if path.lower().endswith(".ply") else read_stl(path)
-
-
 # ----------------------------------------------------------------------------- validation
 
 
-def _face_areas(v, f):
+def face_areas(v, f) -> np.ndarray:
+    """(m,) area of each triangle of vertices v (n, 3) and faces f (m, 3)."""
+    v, f = np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
@@ -559,14 +554,12 @@ def unique_edges(faces, n):
     return np.stack([uk // n, uk % n], axis=1), counts
 
 
-def _components(n, f):
+def components(n, edges):
+    """(count, labels (n,)) of the connected pieces of the graph with undirected edges (E, 2)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    if len(f) == 0:
-        return 1, np.zeros(n, int)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    g = sp.coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+    g = sp.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
     return connected_components(g, directed=False)
 
 
@@ -593,7 +586,7 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
             _fail(path, f"face index {int(faces.max())} out of range (the mesh has {n0} vertices, "
                         f"indices must be in [0, {n0 - 1}])")
         repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-        areas = _face_areas(verts, faces)
+        areas = face_areas(verts, faces)
         scale = max(float(np.ptp(verts, axis=0).max()), 1e-300)
         zero = areas <= 1e-14 * scale * scale
         degenerate = repeated | zero
@@ -654,12 +647,12 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
     non_manifold = open_surface = False
     ncomp = 1
     if not point_cloud:
-        _, counts = unique_edges(f, len(v))
+        edges, counts = unique_edges(f, len(v))
         open_surface = bool((counts == 1).any())
         if (counts > 2).any():
             non_manifold = True
             warnings.append(f"{int((counts > 2).sum())} non-manifold edges: using the robust Laplacian")
-        ncomp, labels = _components(len(v), f)
+        ncomp, labels = components(len(v), edges)
         if ncomp > 1:
             sizes = np.sort(np.bincount(labels))[::-1]
             warnings.append(f"mesh has {ncomp} disconnected pieces (vertices: "

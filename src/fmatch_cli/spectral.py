@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+from scipy.sparse.csgraph import connected_components
 
 from .errors import InputError
-from .mesh import Mesh
+from .mesh import Mesh, unique_edges
 
 N_WKS = 128
 
@@ -103,12 +104,6 @@ def normalise(vertices, faces, robust=False, mass=None):
     centre = (mass[:, None] * vertices).sum(0) / mass.sum()
     scale = 1.0 / np.sqrt(mass.sum())
     return (vertices - centre) * scale, centre, float(scale)
-
-
-def _components_of(W):
-    from scipy.sparse.csgraph import connected_components
-
-    return connected_components(W, directed=False)
 
 
 def _dense_eigs(W, mass, k):
@@ -249,7 +244,7 @@ def eigenbasis(W, mass, k, shift=1e-2, tries=5, method="block"):
     if k >= n:
         raise InputError(f"mesh has {n} vertices; need more than k={k} eigenfunctions (use a smaller --k)")
     W = sp.csr_matrix(W)
-    ncomp, labels = _components_of(W)
+    ncomp, labels = connected_components(W, directed=False)
     if ncomp == 1:
         return _finish(*_eigs_connected(W, mass, k, shift, tries, method), mass)
     order = np.argsort(labels, kind="stable")
@@ -391,8 +386,8 @@ def edges_of(vertices, faces, k_nn=30):
     point cloud."""
     n = len(vertices)
     if len(faces):
-        f = np.asarray(faces, dtype=np.int64)
-        return _sym_unique(f.reshape(-1), f[:, [1, 2, 0]].reshape(-1), n)
+        e = unique_edges(np.asarray(faces, dtype=np.int64), n)[0]
+        return _sym_unique(e[:, 0], e[:, 1], n)
     nbr = _knn(vertices, k_nn)
     src = np.repeat(np.arange(n), nbr.shape[1])
     return _sym_unique(src, nbr.ravel(), n)

@@ -24,7 +24,7 @@ class TrainConfig:
     lr: float = 1e-3
     lr_min: float = 1e-4
     k: int = 200
-    sample: int = 1000
+    sample: int = 800
     input_type: str = "wks"
     seed: int = 0
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
@@ -41,20 +41,34 @@ def select_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
+def find_split(data: str) -> str | None:
+    """The data set's own training split: DATA/train.txt (or, for DATA = a data set's off/
+    folder, the train.txt beside it), or None."""
+    parent = os.path.dirname(os.path.abspath(data))
+    for d in (data, parent if os.path.basename(os.path.abspath(data)) == "off" else None):
+        if d and os.path.isfile(os.path.join(d, "train.txt")):
+            return os.path.join(d, "train.txt")
+    return None
+
+
 def training_files(data: str, split: str | None = None) -> list[str]:
     """Mesh files of a training set: a folder (or its off/ subfolder), optionally filtered by a
-    split file listing one shape name (file stem) per line."""
+    split file listing one shape name (file stem) per line. A name of the split without a mesh
+    is a warning."""
+    import warnings
+
+    from .io_maps import read_text
+
     root = os.path.join(data, "off") if os.path.isdir(os.path.join(data, "off")) else data
     if not os.path.isdir(root):
         raise InputError(f"{data}: not a folder of meshes")
     files = find_meshes([root])
     if split:
-        try:
-            with open(split) as fh:
-                names = {ln.strip() for ln in fh if ln.strip() and not ln.startswith("#")}
-        except OSError as exc:
-            raise InputError(f"{split}: cannot read split file ({exc.strerror})") from None
+        names = {ln.strip() for ln in read_text(split).splitlines() if ln.strip() and not ln.startswith("#")}
         files = [f for f in files if os.path.splitext(os.path.basename(f))[0] in names]
+        missing = len(names) - len({os.path.splitext(os.path.basename(f))[0] for f in files})
+        if missing:
+            warnings.warn(f"{split}: {missing} of its {len(names)} names have no mesh in {root}")
     if len(files) < 2:
         raise InputError(f"{data}: need at least 2 training meshes, found {len(files)}")
     return files

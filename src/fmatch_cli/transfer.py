@@ -115,12 +115,6 @@ def ply_bytes(verts, faces, colors, comment: str = "fmatch") -> bytes:
     return header + va.tobytes() + fa.tobytes()
 
 
-def write_ply(path, verts, faces, colors) -> None:
-    from .io_maps import write_bytes_atomic
-
-    write_bytes_atomic(path, ply_bytes(verts, faces, colors))
-
-
 # ----------------------------------------------------------------------------- rendering
 
 

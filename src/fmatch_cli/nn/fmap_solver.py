@@ -121,11 +121,11 @@ class _RowSolve(torch.autograd.Function):
 class RegularizedFMSolver(nn.Module):
     """forward(A_x, A_y, evals_x, evals_y) -> C_xy (k_y, k_x), mapping X coefficients to Y."""
 
-    def __init__(self, lambda_init: float = 100.0, gamma_init: float = 0.5, learn: bool = True):
+    def __init__(self, lambda_init: float = 100.0, gamma_init: float = 0.5):
         super().__init__()
         g = min(max(gamma_init, 1e-4), 1 - 1e-4)
-        self.log_lambda = nn.Parameter(torch.tensor(math.log(lambda_init)), requires_grad=learn)
-        self.gamma_logit = nn.Parameter(torch.tensor(math.log(g / (1 - g))), requires_grad=learn)
+        self.log_lambda = nn.Parameter(torch.tensor(math.log(lambda_init)))
+        self.gamma_logit = nn.Parameter(torch.tensor(math.log(g / (1 - g))))
 
     @property
     def lam(self) -> torch.Tensor:
