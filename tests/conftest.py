@@ -150,22 +150,65 @@ def example_mesh(example_paths):
     return load_mesh(example_paths[0])
 
 
-@pytest.fixture
-def sphere_file(tmp_path, sphere):
-    """The 642-vertex sphere written as OFF in a temporary folder."""
-    return write_mesh(tmp_path / "sphere.off", *sphere)
+# ----------------------------------------------------------------------------- images
+
+
+def png_pixels(path) -> np.ndarray:
+    """The decoded RGB pixels (h, w, 3) in [0, 1] of a PNG file (fails on anything else)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.format == "PNG", im.format
+        return np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+
+
+def drawn(pixels, background=1.0) -> np.ndarray:
+    """(h, w) mask of the pixels that differ from the (white) background."""
+    return np.abs(pixels - background).max(axis=-1) > 0.05
+
+
+def coloured(pixels) -> np.ndarray:
+    """(h, w) mask of clearly non-grey pixels (a plotted colour, not text or axes)."""
+    return pixels.max(axis=-1) - pixels.min(axis=-1) > 0.2
 
 
 # ----------------------------------------------------------------------------- data, CLI
 
 
+def data_root() -> str:
+    """FMATCH_DATA, or ../shared/data next to the repository."""
+    return os.environ.get("FMATCH_DATA") or os.path.join(os.path.dirname(REPO), "shared", "data")
+
+
 @pytest.fixture(scope="session")
 def fmatch_data():
-    """FMATCH_DATA (default ../shared/data next to the repo); skips the test where absent."""
-    path = os.environ.get("FMATCH_DATA") or os.path.join(os.path.dirname(REPO), "shared", "data")
+    """The benchmark data folder (see data_root); skips the test where it is absent. Tests that
+    use it carry the `data` marker (added here when missing), so CI can count them."""
+    path = data_root()
     if not os.path.isdir(path):
         pytest.skip(f"benchmark data not found at {path} (set FMATCH_DATA)")
     return path
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "fmatch_data" in getattr(item, "fixturenames", ()) and item.get_closest_marker("data") is None:
+            item.add_marker(pytest.mark.data)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """One line that says how many data-dependent tests ran and how many were skipped."""
+    outcome = {}
+    for key in ("passed", "failed", "error", "skipped"):
+        for rep in terminalreporter.stats.get(key, []):
+            if "data" in getattr(rep, "keywords", {}):
+                # a test that got past setup is 'run' whatever its outcome; a skip anywhere is a skip
+                prev = outcome.get(rep.nodeid)
+                outcome[rep.nodeid] = "skipped" if key == "skipped" or prev == "skipped" else "run"
+    if outcome:
+        run = sum(v == "run" for v in outcome.values())
+        terminalreporter.write_line(f"data tests: {run} run, {len(outcome) - run} skipped "
+                                    f"(FMATCH_DATA={data_root()})")
 
 
 def run_cli(*args):
@@ -188,8 +231,3 @@ def run_cli(*args):
         warnings.showwarning = old
     return code, out.getvalue(), err.getvalue()
 
-
-@pytest.fixture
-def cli_run():
-    """The `run_cli` helper as a fixture."""
-    return run_cli

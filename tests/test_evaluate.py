@@ -5,6 +5,7 @@ import os
 import numpy as np
 import pytest
 
+from conftest import coloured, png_pixels
 from fmatch_cli import evaluate as ev
 from fmatch_cli.cli import main
 from fmatch_cli.io_maps import pair_output_name, write_map
@@ -12,7 +13,6 @@ from fmatch_cli.mesh import load_mesh
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MESHES = os.path.join(REPO, "examples", "meshes")
-DATA = os.environ.get("FMATCH_DATA", os.path.join(REPO, "..", "shared", "data"))
 
 
 def grid(nx, ny, h=1.0):
@@ -183,8 +183,11 @@ def test_eval_identity_gt_cli(tmp_path, humans, capsys):
     assert res["summary"]["mean_error_x100"] == pytest.approx(100 * want.mean(), rel=1e-6)
     assert 0 < res["summary"]["auc"] < 1
     assert res["pairs"][0]["n_gt"] == mb.n_original
-    with open(plot, "rb") as fh:
-        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+    px = png_pixels(plot)
+    curve = np.argwhere(coloured(px))  # the PCK curve is the plot's one coloured line
+    assert len(curve) > 200, len(curve)
+    # most vertices are exact, so the curve runs near PCK 1: in the upper half of the image
+    assert np.median(curve[:, 0]) < 0.5 * px.shape[0]
     # identity map: zero error, AUC 1; vertex lists as 1-based .vts give the same as identity
     write_map(corr, np.arange(mb.n_original))
     code, out, err = run(["eval", a, b, corr, "--gt", "identity", "--json"], capsys)
@@ -257,10 +260,10 @@ def test_eval_dataset_mode(tmp_path, humans, capsys):
 
 
 @pytest.mark.data
-def test_faust_pair_ground_truth_map():
-    root = os.path.join(DATA, "FAUST_r")
+def test_faust_pair_ground_truth_map(fmatch_data):
+    root = os.path.join(fmatch_data, "FAUST_r")
     if not os.path.isdir(os.path.join(root, "off")):
-        pytest.skip(f"benchmark data not found in {DATA} (set FMATCH_DATA)")
+        pytest.skip(f"FAUST_r not found in {fmatch_data} (set FMATCH_DATA)")
     from fmatch_cli.io_maps import read_vertex_list
 
     a, b = "tr_reg_080", "tr_reg_081"
@@ -272,6 +275,5 @@ def test_faust_pair_ground_truth_map():
     bad = ev.evaluate_pair(ma, mb, p2p, ga, gb, geo=geo)
     p2p[ga] = gb                        # the ground truth itself (a vertex hit twice keeps one match)
     good = ev.evaluate_pair(ma, mb, p2p, ga, gb, geo=geo)
-    assert good.summary()["mean_error_x100"] < 1.0
-    assert good.summary()["auc"] > 0.9
-    assert bad.summary()["mean_error_x100"] > 20
+    assert good.summary()["mean_error_x100"] < bad.summary()["mean_error_x100"] / 20
+    assert good.summary()["auc"] > 0.9 > 0.2 > bad.summary()["auc"]

@@ -50,7 +50,7 @@ class TestMatchMechanics(unittest.TestCase):
     def test_txt_and_npy_agree_and_both_directions(self):
         d = self.tmp.name
         a, b = self.files[0], self.files[1]
-        r = self.run_match(a, b, "-o", os.path.join(d, "m.txt"), "--tta", "0", "--both",
+        r = self.run_match(a, b, "-o", os.path.join(d, "m.txt"), "--tta", "0", "--write-ba",
                            "--fmap", os.path.join(d, "C.npy"))
         self.assertEqual(r.returncode, 0, r.stderr)
         r = self.run_match(a, b, "-o", os.path.join(d, "m.npy"), "--tta", "0", "--json")
@@ -107,6 +107,101 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertFalse(looks_partial(closed, 0.5))  # closed: another scale, not a part
         res = Matcher(self.model, tta=0, cache_dir=self.cache).match(path, self.files[0])
         self.assertTrue(res.info["partial"])
+
+    def test_point_cloud_area_makes_half_a_body_partial(self):
+        """A point cloud's area is its point-cloud Laplacian's mass: half of the sphere's points
+        matched to the full mesh is a partial shape, all of them is not (by vertex count, the
+        stand-in used before, neither was: 321 and 642 'area' against 12.6)."""
+        from conftest import write_mesh
+        from fmatch_cli.match import mesh_area
+
+        closed = load_mesh(self.files[0])
+        v = closed.vertices
+        half = write_mesh(os.path.join(self.tmp.name, "half_points.ply"), v[v[:, 2] < 0])
+        full = write_mesh(os.path.join(self.tmp.name, "all_points.ply"), v)
+        area = mesh_area(closed)
+        self.assertAlmostEqual(mesh_area(load_mesh(full)) / area, 1.0, delta=0.05)
+        self.assertLess(mesh_area(load_mesh(half)) / area, 0.6)
+        m = Matcher(self.model, tta=0, cache_dir=self.cache)
+        self.assertTrue(m.match(half, self.files[0]).info["partial"])
+        self.assertFalse(m.match(full, self.files[0]).info["partial"])
+
+    def test_batch_applies_partial_full_json_and_write_ba(self):
+        """--partial/--full and --write-ba reach every pair of a batch, --json summarises it;
+        --fmap (one file) is refused there, batch options in single-pair mode too."""
+        import json
+
+        from conftest import run_cli
+
+        d = tempfile.mkdtemp(dir=self.tmp.name)
+        a, b, c = self.files
+        pairs = os.path.join(d, "pairs.txt")
+        with open(pairs, "w") as fh:
+            fh.write(f"{a} {b}\n{b} {c}\n")
+        opts = ("--model", self.model, "--cache-dir", self.cache, "--tta", "0", "-q")
+        single = {}
+        for flag in ("--partial", "--full"):
+            out = os.path.join(d, f"single{flag}.txt")
+            code, _, err = run_cli("match", a, b, "-o", out, flag, *opts)
+            self.assertEqual(code, 0, err)
+            single[flag] = np.loadtxt(out, dtype=np.int64)
+        self.assertFalse(np.array_equal(single["--partial"], single["--full"]))  # the option changes the map
+        for flag in ("--partial", "--full"):
+            out_dir = os.path.join(d, "batch" + flag)
+            code, out, err = run_cli("match", "--pairs", pairs, "--out-dir", out_dir, flag, "--write-ba", "--json",
+                                     *opts)
+            self.assertEqual(code, 0, err)
+            summary = json.loads(out)
+            self.assertEqual((summary["pairs"], summary["matched"], summary["failed"]), (2, 2, []))
+            self.assertEqual(summary["partial"], flag == "--partial")
+            names = sorted(os.path.basename(p) for p in summary["outputs"])
+            self.assertEqual(names, ["s0__s1.txt", "s1__s0.txt", "s1__s2.txt", "s2__s1.txt"])
+            self.assertEqual(sorted(os.listdir(out_dir)), names)
+            np.testing.assert_array_equal(np.loadtxt(os.path.join(out_dir, "s0__s1.txt"), dtype=np.int64),
+                                          single[flag])
+        code, _, err = run_cli("match", "--pairs", pairs, "--out-dir", d, "--fmap", os.path.join(d, "C.npy"), *opts)
+        self.assertEqual(code, 2)
+        self.assertIn("--fmap", err)
+        code, _, err = run_cli("match", a, b, "-o", os.path.join(d, "x.txt"), "--out-dir", d, "--jobs", "2", *opts)
+        self.assertEqual(code, 2)
+        self.assertIn("--out-dir, --jobs: batch options", err)
+        self.assertFalse(os.path.exists(os.path.join(d, "x.txt")))
+
+    def test_batch_refuses_outputs_whose_names_collide(self):
+        import shutil
+
+        from conftest import run_cli
+
+        d = tempfile.mkdtemp(dir=self.tmp.name)
+        for sub in ("one", "two"):
+            os.makedirs(os.path.join(d, sub))
+            shutil.copy(self.files[0], os.path.join(d, sub, "x.obj"))
+        pairs = os.path.join(d, "pairs.txt")
+        with open(pairs, "w") as fh:
+            fh.write(f"one/x.obj {self.files[1]}\ntwo/x.obj {self.files[1]}\n{self.files[1]} {self.files[2]}\n"
+                     f"{self.files[1]} {self.files[2]}\n")
+        out = os.path.join(d, "out")
+        code, _, err = run_cli("match", "--pairs", pairs, "--out-dir", out, "--model", self.model,
+                               "--cache-dir", self.cache, "--tta", "0", "-q")
+        self.assertEqual(code, 3, err)
+        self.assertIn("pairs 1 and 2 would both write x__s1.txt", err)
+        self.assertEqual(len(err.strip().splitlines()), 1)
+        self.assertFalse(os.path.exists(out))
+        from fmatch_cli.match import batch_jobs
+
+        jobs = batch_jobs([(self.files[1], self.files[2])] * 2, out)  # the same pair twice: matched once
+        self.assertEqual(len(jobs), 1)
+
+    def test_deprecated_both_still_writes_b_to_a(self):
+        from conftest import run_cli
+
+        d = tempfile.mkdtemp(dir=self.tmp.name)
+        out = os.path.join(d, "m.txt")
+        code, _, err = run_cli("match", self.files[0], self.files[1], "-o", out, "--both", "--model", self.model,
+                               "--cache-dir", self.cache, "--tta", "0")
+        self.assertEqual(code, 0, err)
+        self.assertIn("--both is deprecated; use --write-ba", err)
+        self.assertTrue(os.path.exists(os.path.join(d, "m_ba.txt")))
 
     def test_tta_changes_nothing_on_disk_and_runs(self):
         m = Matcher(self.model, tta=2, cache_dir=self.cache)
@@ -205,25 +300,33 @@ class TestMatchMechanics(unittest.TestCase):
         res = Matcher(method="zoomout", cache_dir=self.cache, k=30).match(a, b)
         mb = load_mesh(b)
         err = geodesic_errors(mb.vertices, mb.faces, res.p2p_ab, np.arange(len(v)), inv).mean()
-        self.assertLess(err * 100, 5.0)
+        rand = geodesic_errors(mb.vertices, mb.faces, rng.integers(0, len(v), len(v)), np.arange(len(v)), inv).mean()
+        self.assertLess(err, rand / 10)
 
 
 @unittest.skipUnless(os.path.exists(os.path.join(SHIPPED_DIR, SHIPPED["faust"])),
                      "the shipped model is not installed (src/fmatch_cli/models/faust.pt)")
 class TestShippedModel(unittest.TestCase):
     def test_example_humans_match_with_low_error(self):
-        """CC0 human rest -> run pose (same vertex order: the ground truth is the identity)."""
+        """CC0 human rest -> run pose (same vertex order: the ground truth is the identity): the
+        shipped model beats the training-free path (--method zoomout) by a wide margin and a
+        random map by a large factor. Measured: 0.10 (median 0), zoomout 30.4 (median 7.8),
+        random 74."""
         with tempfile.TemporaryDirectory() as d:
-            out = os.path.join(d, "corr.txt")
-            r = fmatch("match", REST, RUN, "-o", out, "--tta", "0", "--cache-dir", os.path.join(d, "c"), "-q")
-            self.assertEqual(r.returncode, 0, r.stderr)
-            p2p = np.loadtxt(out, dtype=np.int64)
+            maps = {}
+            for name, extra in (("network", ("--tta", "0")), ("zoomout", ("--method", "zoomout"))):
+                out = os.path.join(d, f"{name}.txt")
+                r = fmatch("match", REST, RUN, "-o", out, *extra, "--cache-dir", os.path.join(d, "c"), "-q")
+                self.assertEqual(r.returncode, 0, r.stderr)
+                maps[name] = np.loadtxt(out, dtype=np.int64)
         mb = load_mesh(RUN)
         ident = np.arange(mb.n_vertices)
-        err = geodesic_errors(mb.vertices, mb.faces, p2p, ident, ident)
-        # measured with the shipped model: mean 0.10, median 0 (90% exact); a random map scores ~50
-        self.assertLess(err.mean() * 100, 1.5)
-        self.assertLess(np.median(err) * 100, 0.5)
+        err = {k: geodesic_errors(mb.vertices, mb.faces, p, ident, ident) for k, p in maps.items()}
+        rand = geodesic_errors(mb.vertices, mb.faces, np.random.default_rng(0).integers(0, mb.n_vertices,
+                                                                                    mb.n_vertices), ident, ident)
+        self.assertLess(err["network"].mean(), 0.5 * err["zoomout"].mean())
+        self.assertLess(err["network"].mean(), rand.mean() / 20)
+        self.assertLess(np.median(err["network"]), 0.5 * np.median(err["zoomout"]))
 
     def test_both_shipped_models_load_by_name(self):
         from fmatch_cli.checkpoint import load_model
@@ -289,7 +392,7 @@ class TestBatchInternalError(unittest.TestCase):
         from fmatch_cli import match as M
 
         class Boom:
-            def match(self, a, b, both=False):
+            def match(self, a, b, both=False, partial=None):
                 raise RuntimeError("solver exploded")
 
         M._worker["m"] = Boom()

@@ -178,7 +178,7 @@ def test_bad_mesh_through_every_command(env, tmp_path, command, case):
     elif command == "eval":
         res = fm("eval", bad, env["b"], env["map"], "--gt", "identity", "--csv", out + ".csv", "-q")
     elif command == "transfer":
-        res = fm("transfer", bad, env["b"], env["map"], "-o", out, "-q")
+        res = fm("transfer", bad, env["b"], env["map"], "--out-dir", out, "-q")
     else:
         data = os.path.join(d, "data")
         os.makedirs(data, exist_ok=True)
@@ -267,7 +267,7 @@ def test_bad_map_through_eval_and_transfer(env, tmp_path, command, case):
         res = fm("eval", env["a"], env["b"], bad, "--gt", "identity", "--csv", out + ".csv",
                  "--plot", out + ".png", "-q")
     else:
-        res = fm("transfer", env["a"], env["b"], bad, "-o", out, "--png", "-q")
+        res = fm("transfer", env["a"], env["b"], bad, "--out-dir", out, "--png", "-q")
     assert time.perf_counter() - t0 < 10
     assert_one_line_error(res, 3, os.path.basename(bad))
     assert not [p for p in os.listdir(d) if p.startswith("out")], os.listdir(d)
@@ -278,7 +278,7 @@ def test_good_map_passes_eval_and_transfer(env, tmp_path):
     """The control for the matrix above: the same commands succeed on a valid map."""
     rc, _, err = fm("eval", env["a"], env["b"], env["map"], "--gt", "identity", "--csv", tmp_path / "r.csv", "-q")
     assert rc == 0, err
-    rc, out, err = fm("transfer", env["a"], env["b"], env["map"], "-o", tmp_path / "t", "-q")
+    rc, out, err = fm("transfer", env["a"], env["b"], env["map"], "--out-dir", tmp_path / "t", "-q")
     assert rc == 0, err
     assert sorted(os.listdir(tmp_path / "t")) == ["a_s0.ply", "b_s1.ply"]
 
@@ -380,10 +380,10 @@ def test_outputs_in_impossible_locations(env, tmp_path):
     cases = [
         ("match", env["a"], env["b"], "-o", under + ".txt", *m),
         ("match", env["a"], env["b"], "-o", ok, "--fmap", under + ".npy", *m),
-        ("match", env["a"], env["b"], "-o", ok, "--both", *m),  # ok_ba.txt is a folder, made below
+        ("match", env["a"], env["b"], "-o", ok, "--write-ba", *m),  # ok_ba.txt is a folder, made below
         ("eval", env["a"], env["b"], env["map"], "--gt", "identity", "--csv", under + ".csv", "-q"),
         ("eval", env["a"], env["b"], env["map"], "--gt", "identity", "--plot", under + ".png", "-q"),
-        ("transfer", env["a"], env["b"], env["map"], "-o", under, "-q"),
+        ("transfer", env["a"], env["b"], env["map"], "--out-dir", under, "-q"),
         ("train", "--data", os.path.dirname(env["a"]), "--out", under + ".pt", "--steps", 100000, "--k", 30,
          "--cache-dir", env["cache"], "-q"),
         ("train", "--data", os.path.dirname(env["a"]), "--out", tmp_path, "--steps", 100000, "--k", 30,

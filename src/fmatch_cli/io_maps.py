@@ -47,7 +47,7 @@ def pair_output_name(a: str, b: str, ext: str = ".txt") -> str:
     def stem(s):
         s = os.path.basename(os.fspath(s))
         root, e = os.path.splitext(s)
-        return root if e.lower() in (".off", ".obj", ".ply", ".stl") else s
+        return root if e.lower() in (".off", ".obj", ".ply", ".stl", ".glb", ".gltf") else s
 
     ext = ext if ext.startswith(".") else "." + ext
     return f"{stem(a)}{PAIR_SEPARATOR}{stem(b)}{ext}"

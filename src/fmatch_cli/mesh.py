@@ -4,12 +4,14 @@ Everything downstream works on the cleaned mesh; `Mesh.kept` maps each cleaned
 vertex to the user's original vertex index, and `Mesh.to_cleaned` maps each
 original vertex to a cleaned one, so outputs always refer to the user's file.
 
-The readers (OFF, OBJ, PLY ascii/binary, STL ascii/binary) are our own: they keep
-the file's vertex order, triangulate polygons as fans, and check every count
+The readers of OFF, OBJ, PLY (ascii/binary) and STL (ascii/binary) are our own: they
+keep the file's vertex order, triangulate polygons as fans, and check every count
 against the bytes actually present *before* allocating anything, so a header
 announcing absurd counts, a truncated body or garbage gives a one-line
-`InputError` naming the file. `validate` is the single place where geometry is
-checked and repaired.
+`InputError` naming the file. glTF/GLB, a scene format with buffers, accessors and
+transforms, is read by trimesh (process=False keeps the buffer's vertex order);
+docs/formats.md says why. `validate` is the single place where geometry is checked
+and repaired.
 
 Conventions (see the README's "Input meshes"):
 - a file with vertices and no faces (OFF with 0 faces, OBJ without `f` lines,
@@ -29,7 +31,8 @@ import numpy as np
 from .errors import InputError, reading
 from .io_maps import read_text
 
-MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
+MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl", ".glb", ".gltf")
+MAX_GLTF_BYTES = 2 << 30  # a glTF/GLB larger than this is refused before trimesh reads it
 
 # Largest coordinate magnitude accepted (areas must not overflow float64).
 MAX_COORD = 1e100
@@ -536,6 +539,41 @@ def _weld(path, corners):
     return corners[first[order]], rank[inv.reshape(-1)].reshape(-1, 3)
 
 
+# ----------------------------------------------------------------------------- glTF / GLB
+
+
+def read_gltf(path):
+    """glTF 2.0 (.gltf with its buffers, or binary .glb) through trimesh, process=False: the
+    vertices in buffer order, primitive after primitive, with the scene's transforms applied;
+    a scene without triangles is an error. Every failure is one InputError line."""
+    import logging
+
+    import trimesh
+
+    with reading(path, "mesh file"):
+        size = os.path.getsize(path)
+        with open(path, "rb"):
+            pass
+    if size == 0:
+        _fail(path, "file is empty")
+    if size > MAX_GLTF_BYTES:
+        _fail(path, f"glTF file of {size} bytes is larger than the {MAX_GLTF_BYTES} accepted")
+    log = logging.getLogger("trimesh")
+    was, log.disabled = log.disabled, True  # its log lines would be more than the one error line
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+        verts = np.asarray(loaded.vertices, dtype=np.float64)
+        faces = np.asarray(loaded.faces, dtype=np.int64)
+    except Exception as exc:  # trimesh raises many kinds; all mean an unreadable file
+        msg = (str(exc).splitlines() or [type(exc).__name__])[0][:120]
+        _fail(path, f"cannot read glTF ({msg})")
+    finally:
+        log.disabled = was
+    if len(verts) == 0:
+        _fail(path, "glTF file has no mesh (no vertices)")
+    return verts, faces.reshape(-1, 3)
+
+
 # ----------------------------------------------------------------------------- validation
 
 
@@ -662,11 +700,12 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
                 warnings=warnings, non_manifold=non_manifold, open_surface=open_surface, n_components=int(ncomp))
 
 
-_READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl}
+_READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl, ".glb": read_gltf,
+            ".gltf": read_gltf}
 
 
 def load_mesh(path, min_vertices: int = 3) -> Mesh:
-    """Read and validate a mesh file (.off, .obj, .ply, .stl); InputError on bad input."""
+    """Read and validate a mesh file (.off, .obj, .ply, .stl, .glb, .gltf); InputError on bad input."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in MESH_EXTENSIONS:

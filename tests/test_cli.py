@@ -1,0 +1,114 @@
+"""The command line as a whole: help text for every option, the shared options only where a
+command uses them, train's defaults against the shipped models' recipe, and train's split."""
+import os
+import shutil
+
+import click
+import pytest
+import torch
+
+from conftest import run_cli
+from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR, read_checkpoint
+from fmatch_cli.cli import cli
+from fmatch_cli.train import find_split, training_files
+
+COMMANDS = sorted(cli.commands)
+
+
+def _options(name):
+    return {p.name: p for p in cli.commands[name].params if isinstance(p, click.Option)}
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_every_visible_option_has_help_text(name):
+    missing = [p.opts[0] for p in _options(name).values() if not p.hidden and not (p.help or "").strip()]
+    assert not missing, f"fmatch {name}: options without help: {missing}"
+
+
+def test_shared_options_only_where_the_command_uses_them():
+    uses = {name: set(_options(name)) for name in COMMANDS}
+    for name in COMMANDS:
+        assert "quiet" in uses[name], name
+    assert {n for n in COMMANDS if "device" in uses[n]} == {"match", "train"}
+    assert {n for n in COMMANDS if "cache_dir" in uses[n]} == {"eval", "match", "preprocess", "train"}
+    code, _, err = run_cli("preprocess", "x.off", "--device", "cpu")
+    assert code == 2 and "No such option" in err
+
+
+def test_train_defaults_reproduce_the_shipped_recipe():
+    """Sample size and loss weights of `fmatch train` are those stored in the shipped checkpoints."""
+    opts = _options("train")
+    shipped = [os.path.join(SHIPPED_DIR, f) for f in SHIPPED.values()]
+    shipped = [p for p in shipped if os.path.exists(p)]
+    if not shipped:
+        pytest.skip("no shipped model installed")
+    for path in shipped:
+        train = read_checkpoint(path)["config"]["train"]
+        assert opts["sample"].default == train["sample"], path
+        for term, weight in train["weights"].items():
+            assert opts[f"w_{term}"].default == weight, (path, term)
+        assert opts["k"].default == read_checkpoint(path)["config"]["k"]
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    from test_train import write_spheres
+
+    off = tmp_path / "set" / "off"
+    off.mkdir(parents=True)
+    write_spheres(str(off))
+    return tmp_path / "set"
+
+
+def _train(data, out, cache, *extra):
+    return run_cli("train", "--data", data, "--steps", 1, "--k", 30, "--sample", 50, "--out", out,
+                   "--cache-dir", cache, *extra)
+
+
+def test_train_uses_the_data_sets_split_and_says_which_shapes(dataset, tmp_path):
+    cache = tmp_path / "cache"
+    code, _, err = _train(dataset, tmp_path / "all.pt", cache)
+    assert code == 0, err
+    assert "no split file" in err and "test shapes included" in err
+    assert "training on 3 shapes (s0 ... s2)" in " ".join(err.split())
+    (dataset / "train.txt").write_text("s0\ns2\nmissing\n")
+    code, _, err = _train(dataset, tmp_path / "split.pt", cache)
+    assert code == 0, err
+    text = " ".join(err.split())
+    assert f"split: {dataset / 'train.txt'}" in text and "training on 2 shapes (s0 ... s2)" in text
+    assert "1 of its 3 names have no mesh" in text
+    assert read_checkpoint(str(tmp_path / "split.pt"))["config"]["train"]["shapes"] == 2
+    (tmp_path / "mine.txt").write_text("s1\ns2\n")
+    code, _, err = _train(dataset / "off", tmp_path / "own.pt", cache, "--split", tmp_path / "mine.txt")
+    assert code == 0 and "training on 2 shapes (s1 ... s2)" in " ".join(err.split()), err
+    assert find_split(str(dataset / "off")) == str(dataset / "train.txt")  # the off/ folder finds it too
+
+
+def test_init_with_resume_is_a_warning_and_val_every_needs_val_pairs(dataset, tmp_path):
+    cache, out = tmp_path / "cache", tmp_path / "m.pt"
+    code, _, err = _train(dataset, out, cache)
+    assert code == 0, err
+    before = read_checkpoint(str(out))["model"]
+    code, _, err = _train(dataset, out, cache, "--resume", "--init", tmp_path / "other.pt")
+    assert code == 0, err
+    assert "--init" in err and "is ignored: --resume continues from" in " ".join(err.split())
+    after = read_checkpoint(str(out))["model"]
+    assert all(torch.equal(before[k], after[k]) for k in before)  # resumed at its end: unchanged
+    code, _, err = _train(dataset, tmp_path / "v.pt", cache, "--val-every", 5)
+    assert code == 2 and "--val-pairs" in err
+
+
+@pytest.mark.data
+def test_split_files_of_the_benchmark_data(fmatch_data):
+    smal = os.path.join(fmatch_data, "SMAL_r")
+    if not os.path.isdir(os.path.join(smal, "off")):
+        pytest.skip(f"SMAL_r not found in {fmatch_data}")
+    split = find_split(smal)
+    assert split == os.path.join(smal, "train.txt")
+    names = {os.path.splitext(os.path.basename(f))[0] for f in training_files(smal, split)}
+    with open(os.path.join(smal, "test.txt")) as fh:
+        test = {ln.strip() for ln in fh if ln.strip()}
+    assert len(names) == 32 and not names & test
+    faust = os.path.join(fmatch_data, "FAUST_r")
+    if os.path.isdir(faust):
+        assert find_split(faust) is None  # no split file: train warns and uses every shape
