@@ -150,6 +150,28 @@ def example_mesh(example_paths):
     return load_mesh(example_paths[0])
 
 
+@pytest.fixture(scope="session")
+def env(tmp_path_factory):
+    """Three 642-vertex spheres (s0-s2.obj), a tiny model trained one step on them (k = 30),
+    their spectral cache, an identity map s0 -> s1 and a regular file (to put outputs under)."""
+    from fmatch_cli.train import Trainer
+    from test_train import small_cfg, write_spheres
+
+    tmp = str(tmp_path_factory.mktemp("fmatch-env"))
+    shapes = os.path.join(tmp, "shapes")
+    os.makedirs(shapes)
+    files = write_spheres(shapes)
+    cache = os.path.join(tmp, "cache")
+    model = os.path.join(tmp, "tiny.pt")
+    Trainer(files, small_cfg(1), model, cache_dir=cache, log=lambda *a: None).run()  # caches k=30 too
+    good_map = os.path.join(tmp, "good.txt")
+    np.savetxt(good_map, np.arange(642), fmt="%d")
+    afile = os.path.join(tmp, "afile")
+    with open(afile, "w") as fh:
+        fh.write("a regular file\n")
+    return dict(tmp=tmp, files=files, a=files[0], b=files[1], cache=cache, model=model, map=good_map, afile=afile)
+
+
 # ----------------------------------------------------------------------------- images
 
 

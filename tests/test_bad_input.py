@@ -1,6 +1,8 @@
-"""Every bad mesh gives one clear line and exit code 3 through `fmatch preprocess`;
-the readers never raise anything but InputError (property tests)."""
+"""The bad-mesh matrix: every bad mesh file gives one clear line naming it and exit code 3
+through every command that reads meshes, with nothing left behind; the readers never raise
+anything but InputError (property tests on random, truncated and corrupted files)."""
 import os
+import shutil
 import subprocess
 import sys
 
@@ -25,6 +27,17 @@ _stlb = stl_binary(V, F)
 _stl = stl_text(V, F)
 
 
+def _trimesh_exports():
+    """PLY, STL and GLB as trimesh writes them (other writers than the conftest ones)."""
+    import trimesh
+
+    m = trimesh.Trimesh(V, F, process=False)
+    return m.export(file_type="ply"), m.export(file_type="stl"), m.export(file_type="glb")
+
+
+_plyt, _stlt, _glb = _trimesh_exports()
+
+
 def _binary_ply_head(nv):
     return ("ply\nformat binary_little_endian 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
             "property float z\nend_header\n" % nv).encode()
@@ -39,6 +52,11 @@ CASES = {
     "comments_only": ("comments.off", "# one\n# two\n"),
     "garbage_binary_off": ("garbage.off", bytes(range(256)) * 4),
     "garbage_text_obj": ("garbage.obj", "hello\nworld\n"),
+    "garbage_text_not_utf8": ("garbage8.obj", b"hello world\nthis is not a mesh \xff\xfe\n"),
+    "garbage_glb": ("garbage.glb", b"glTF" + bytes(range(200))),
+    "truncated_glb": ("trunc.glb", _glb[: len(_glb) // 2]),
+    "gltf_without_meshes": ("empty.gltf", '{"asset": {"version": "2.0"}}'),
+    "gltf_not_json": ("text.gltf", "this is not json\n"),
     "garbage_ply": ("garbage.ply", b"\x89PNG" + bytes(range(200))),
     "garbage_stl": ("garbage.stl", b"\x01\x02" * 100),
     "binary_off": ("bin.off", b"OFF BINARY\n" + bytes(40)),
@@ -81,29 +99,66 @@ CASES = {
 
 
 def make_case(folder, spec):
+    """Write a case (file name, content) into folder: None = leave it missing, "DIR" = a folder,
+    str or bytes = the file's content. Returns the path."""
     name, content = spec
     path = os.path.join(folder, name)
     if content == "DIR":
-        os.makedirs(path)
+        os.makedirs(path, exist_ok=True)
     elif content is not None:
         with open(path, "wb") as fh:
             fh.write(content if isinstance(content, bytes) else content.encode())
     return path
 
 
-def assert_one_line_error(code, err, name):
-    assert code == 3, err
+def leftovers(folder):
+    """Temporary files of atomic writes left in a folder (recursively)."""
+    return [os.path.join(r, f) for r, _, fs in os.walk(folder) for f in fs if f.startswith(".tmp-")]
+
+
+def assert_one_line_error(code, err, name, want=3):
+    assert code == want, err
     assert "Traceback" not in err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fmatch: error: "), err
     assert "internal error" not in lines[0] and name in lines[0], err
 
 
+# cases about too few vertices for k: eval and transfer build no eigenbasis, so such meshes are valid there
+FEW_VERTICES = {"fewer_vertices_than_k", "point_cloud_too_small"}
+
+
+@pytest.mark.parametrize("command", ["preprocess", "match", "eval", "transfer", "train"])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_bad_mesh_through_preprocess(case, tmp_path):
-    path = make_case(str(tmp_path), CASES[case])
-    code, out, err = run_cli("preprocess", path, "--k", 20, "--no-cache")
-    assert_one_line_error(code, err, os.path.basename(path))
+def test_bad_mesh_through_every_command(env, tmp_path, command, case):
+    if case in FEW_VERTICES and command in ("eval", "transfer"):
+        pytest.skip("eval and transfer use no eigenbasis")
+    if command == "train" and case in ("missing", "unsupported_extension"):
+        pytest.skip("train lists a folder: such files are not part of it")  # a missing folder: test_robustness
+    d = str(tmp_path)
+    bad = make_case(d, CASES[case])
+    out = os.path.join(d, "out")
+    name = os.path.basename(bad)
+    if command == "preprocess":
+        code, _, err = run_cli("preprocess", bad, "--k", 20, "--no-cache", "-q")
+    elif command == "match":
+        code, _, err = run_cli("match", bad, env["b"], "-o", out + ".txt", "--model", env["model"], "--tta", 0,
+                               "--cache-dir", env["cache"], "-q")
+    elif command == "eval":
+        code, _, err = run_cli("eval", bad, env["b"], env["map"], "--gt", "identity", "--csv", out + ".csv", "-q")
+    elif command == "transfer":
+        code, _, err = run_cli("transfer", bad, env["b"], env["map"], "--out-dir", out, "-q")
+    else:
+        data = os.path.join(d, "data")
+        os.makedirs(data, exist_ok=True)
+        for f in env["files"][:2]:
+            shutil.copy(f, data)
+        bad = make_case(data, CASES[case])
+        code, _, err = run_cli("train", "--data", data, "--steps", 2, "--k", 30, "--sample", 50,
+                               "--out", out + ".pt", "--cache-dir", env["cache"], "-q")
+    assert_one_line_error(code, err, name)
+    assert not [p for p in os.listdir(d) if p.startswith("out")], os.listdir(d)
+    assert not leftovers(d)
 
 
 @pytest.mark.parametrize("case", sorted(set(CASES) - {"unsupported_extension", "missing", "directory"}))
@@ -115,6 +170,27 @@ def test_bad_mesh_is_an_input_error_from_load_mesh(case, tmp_path):
         assert "\n" not in str(exc) and os.path.basename(path) in str(exc)
     else:  # only a point cloud too small for k can load, with min_vertices
         pytest.fail(f"loaded {m.n_vertices} vertices")
+
+
+def test_unreadable_mesh_file(tmp_path, monkeypatch):
+    """A file that exists but cannot be read (permission denied; root reads everything, so the
+    open is made to fail): one line, exit 3, whatever user runs the tests."""
+    import builtins
+
+    path = str(tmp_path / "locked.off")
+    with open(path, "w") as fh:
+        fh.write(off_text(V, F))
+    real_open = builtins.open
+
+    def deny(file, *a, **kw):
+        if os.fspath(file) == path:
+            raise PermissionError(13, "Permission denied", path)
+        return real_open(file, *a, **kw)
+
+    monkeypatch.setattr(builtins, "open", deny)
+    code, _, err = run_cli("preprocess", path, "--k", 20, "--no-cache", "-q")
+    assert_one_line_error(code, err, "locked.off")
+    assert "permission denied" in err
 
 
 def test_bad_mesh_through_a_real_process(tmp_path):
@@ -141,7 +217,7 @@ def test_all_bad_files_together_exit_3_and_mixed_exit_5(tmp_path, sphere):
 
 PROPS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 VALID = {".off": _off.encode(), ".obj": _obj.encode(), ".ply": _ply.encode(), "b.ply": _plyb,
-         ".stl": _stl.encode(), "b.stl": _stlb}
+         ".stl": _stl.encode(), "b.stl": _stlb, "t.ply": _plyt, "t.stl": _stlt, ".glb": _glb}
 
 
 def _check(tmp_path, ext, data):
@@ -159,7 +235,7 @@ def _check(tmp_path, ext, data):
 
 
 @PROPS
-@given(ext=st.sampled_from([".off", ".obj", ".ply", ".stl"]), data=st.binary(max_size=2000))
+@given(ext=st.sampled_from([".off", ".obj", ".ply", ".stl", ".glb"]), data=st.binary(max_size=2000))
 def test_random_bytes_only_raise_input_error(tmp_path, ext, data):
     _check(tmp_path, ext, data)
 
@@ -187,3 +263,12 @@ def test_corrupted_valid_files_only_raise_input_error(tmp_path, ext, edits):
     for pos, byte in edits:
         data[int(pos * len(data))] = byte
     _check(tmp_path, ext, bytes(data))
+
+
+OFF_ALPHABET = "OFF0123456789  \n\n.-+eEnaif#x\r\t"
+
+
+@PROPS
+@given(ext=st.sampled_from([".off", ".obj"]), body=st.text(OFF_ALPHABET + "vf/", max_size=400))
+def test_text_mesh_readers_on_mesh_like_text(tmp_path, ext, body):
+    _check(tmp_path, ext, (("OFF\n" if ext == ".off" else "") + body).encode())

@@ -52,10 +52,20 @@ def test_repairs_are_warnings_on_stderr(tmp_path, sphere):
 
 
 def test_point_cloud_and_non_manifold_preprocess(tmp_path, sphere):
+    """A point cloud and a mesh with a non-manifold edge (a third triangle on an edge) both
+    preprocess, the latter with a warning that it uses the robust Laplacian."""
     v, f = sphere
     pc = write_mesh(tmp_path / "pc.ply", v)
     code, out, err = run_cli("preprocess", pc, "--k", 20, "--no-cache")
     assert code == 0 and "computed" in out, err
+    assert load_mesh(pc).is_point_cloud
+    a, b = f[0, 0], f[0, 1]
+    far = int(np.argmax(np.linalg.norm(v - v[a], axis=1)))
+    nm = write_mesh(tmp_path / "nm.off", v, np.vstack([f, [[a, b, far]]]))
+    code, out, err = run_cli("preprocess", nm, "--k", 20, "--no-cache")
+    assert code == 0 and "computed" in out, err
+    assert "non-manifold edges: using the robust Laplacian" in err
+    assert load_mesh(nm).non_manifold and not load_mesh(nm).is_point_cloud
 
 
 def test_no_meshes_and_bad_options(tmp_path):

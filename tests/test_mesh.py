@@ -1,4 +1,4 @@
-"""Mesh readers (OFF, OBJ, PLY, STL), validation and repairs."""
+"""Mesh readers (OFF, OBJ, PLY, STL, glTF/GLB), validation and repairs."""
 import os
 
 import numpy as np
@@ -159,9 +159,29 @@ def test_example_meshes_load(example_paths):
 
 
 def test_find_meshes(tmp_path, sphere):
-    for name in ["b.off", "a.OBJ", "c.ply", "d.stl", "notes.txt"]:
+    for name in ["b.off", "a.OBJ", "c.ply", "d.stl", "e.glb", "f.gltf", "notes.txt"]:
         write_bytes(tmp_path / name, "x")
     os.makedirs(tmp_path / "sub.off")
     got = find_meshes([tmp_path, "other.obj"])
-    assert [os.path.basename(p) for p in got] == ["a.OBJ", "b.off", "c.ply", "d.stl", "sub.off", "other.obj"]
-    assert set(MESH_EXTENSIONS) == {".off", ".obj", ".ply", ".stl"}
+    assert [os.path.basename(p) for p in got] == ["a.OBJ", "b.off", "c.ply", "d.stl", "e.glb", "f.gltf", "sub.off",
+                                                  "other.obj"]
+    assert set(MESH_EXTENSIONS) == {".off", ".obj", ".ply", ".stl", ".glb", ".gltf"}
+
+
+@pytest.mark.parametrize("ext", [".glb", ".gltf"])
+def test_gltf_through_trimesh_keeps_vertex_order(tmp_path, sphere, ext):
+    """glTF/GLB is read by trimesh with process=False: the buffer's vertex order, duplicate and
+    unreferenced vertices kept (validate reports them), as the own readers do."""
+    import trimesh
+
+    v, f = sphere
+    perm = np.random.default_rng(2).permutation(len(v))
+    inv = np.argsort(perm)
+    v2 = np.vstack([v[perm], [[5.0, 5.0, 5.0]]])  # one unreferenced vertex at the end
+    path = str(tmp_path / f"s{ext}")
+    trimesh.Trimesh(v2, inv[f], process=False).export(path)
+    m = load_mesh(path)
+    assert m.n_original == len(v2)
+    np.testing.assert_allclose(m.vertices, v2[:-1], atol=1e-6)  # float32 buffers
+    np.testing.assert_array_equal(m.faces, inv[f])
+    assert any("1 unreferenced" in w for w in m.warnings)

@@ -38,7 +38,7 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.train import Trainer, TrainConfig  # noqa: E402
 
 from conftest import run_cli  # noqa: E402
-from test_train import small_cfg, write_spheres  # noqa: E402
+from test_bad_input import leftovers, make_case  # noqa: E402
 
 N = 642  # vertices of the test spheres (icosphere, 3 subdivisions)
 PROPS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -66,11 +66,6 @@ def assert_one_line_error(res, code, name=None):
         assert name in lines[0], err
 
 
-def leftovers(folder):
-    """Temporary files of atomic writes left in a folder (recursively)."""
-    return [os.path.join(r, f) for r, _, fs in os.walk(folder) for f in fs if f.startswith(".tmp-")]
-
-
 def off_text(v, f):
     return "OFF\n%d %d 0\n" % (len(v), len(f)) + "".join("%.17g %.17g %.17g\n" % tuple(x) for x in v) + \
         "".join("3 %d %d %d\n" % tuple(x) for x in f)
@@ -80,116 +75,7 @@ SMALL_SPHERE = trimesh.creation.icosphere(subdivisions=1)  # 42 vertices: for th
 V, F = np.asarray(SMALL_SPHERE.vertices), np.asarray(SMALL_SPHERE.faces)
 
 
-@pytest.fixture(scope="module")
-def env():
-    tmp = tempfile.mkdtemp(prefix="fmatch-robust-")
-    shapes = os.path.join(tmp, "shapes")
-    os.makedirs(shapes)
-    files = write_spheres(shapes)
-    cache = os.path.join(tmp, "cache")
-    model = os.path.join(tmp, "tiny.pt")
-    Trainer(files, small_cfg(1), model, cache_dir=cache, log=lambda *a: None).run()  # caches k=30 too
-    good_map = os.path.join(tmp, "good.txt")
-    np.savetxt(good_map, np.arange(N), fmt="%d")
-    afile = os.path.join(tmp, "afile")
-    with open(afile, "w") as fh:
-        fh.write("a regular file\n")
-    e = dict(tmp=tmp, files=files, a=files[0], b=files[1], cache=cache, model=model, map=good_map, afile=afile)
-    yield e
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
-# ----------------------------------------------------------------------------- bad meshes
-
-
-def _binary_ply(n_vertices):
-    head = ("ply\nformat binary_little_endian 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
-            "property float z\nend_header\n" % n_vertices).encode()
-    return head + b"\0" * 24
-
-
-_sphere = off_text(V, F)
-_lines = _sphere.splitlines(True)
-MESH_CASES = {
-    # name: (file name, content; None = missing, "DIR" = a directory)
-    "missing": ("missing.off", None),
-    "directory": ("folder.off", "DIR"),
-    "empty": ("empty.off", b""),
-    "blank": ("blank.obj", b"   \n\n\t\n"),
-    "comments_only": ("comments.off", b"# a comment\n# another\n"),
-    "garbage_binary": ("garbage.off", bytes(range(256)) * 8),
-    "garbage_text": ("garbage.obj", b"hello world\nthis is not a mesh \xff\xfe\n"),
-    "garbage_ply": ("garbage.ply", b"\x8b" + bytes(range(255)) * 3),
-    "garbage_stl": ("garbage.stl", b"solid x\nnonsense\n" + bytes(range(1, 200))),
-    "truncated_off": ("truncated.off", "".join(_lines[: len(_lines) // 3]).encode()),
-    "absurd_counts": ("absurd.off", b"OFF\n1000000000000 1000000000000 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"),
-    "absurd_ply": ("absurd.ply", _binary_ply(10 ** 12)),
-    "nan_coordinate": ("nan.off", b"OFF\n3 1 0\n0 0 0\nnan 1 0\n0 1 0\n3 0 1 2\n"),
-    "inf_coordinate": ("inf.obj", b"v 0 0 0\nv 1 0 inf\nv 0 1 0\nf 1 2 3\n"),
-    "face_out_of_range": ("oor.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 3\n"),
-    "face_negative": ("negative.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 -1 2\n"),
-    "face_beyond_int64": ("huge.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999999\n"),
-    "non_integer_face": ("floatface.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 1.5\n"),
-    "all_degenerate": ("degenerate.off", b"OFF\n4 2 0\n0 0 0\n1 0 0\n2 0 0\n3 0 0\n3 0 1 2\n3 1 2 3\n"),
-    "fewer_vertices_than_k": ("tetra.off", off_text(np.eye(4, 3), [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
-                              .encode()),
-    "unsupported_extension": ("mesh.xyz", b"0 0 0\n1 0 0\n0 1 0\n"),
-}
-
-
-def make_case(folder, spec):
-    name, content = spec
-    path = os.path.join(folder, name)
-    if content == "DIR":
-        os.makedirs(path, exist_ok=True)
-    elif content is not None:
-        with open(path, "wb") as fh:
-            fh.write(content)
-    return path
-
-
-@pytest.mark.parametrize("case", sorted(MESH_CASES))
-def test_mesh_reader_rejects(case, tmp_path):
-    path = make_case(str(tmp_path), MESH_CASES[case])
-    t0 = time.perf_counter()
-    with pytest.raises(InputError) as ei:
-        load_mesh(path, min_vertices=21)
-    assert time.perf_counter() - t0 < 5  # absurd counts fail fast, without allocating
-    msg = str(ei.value)
-    assert "\n" not in msg and os.path.basename(path) in msg
-
-
-@pytest.mark.parametrize("command", ["preprocess", "match", "eval", "transfer", "train"])
-@pytest.mark.parametrize("case", sorted(MESH_CASES))
-def test_bad_mesh_through_every_command(env, tmp_path, command, case):
-    if case == "fewer_vertices_than_k" and command in ("eval", "transfer"):
-        pytest.skip("eval and transfer use no eigenbasis")
-    if command == "train" and case in ("missing", "unsupported_extension"):
-        pytest.skip("train lists a folder: such files are not part of it")  # missing folder: below
-    d = str(tmp_path)
-    bad = make_case(d, MESH_CASES[case])
-    out = os.path.join(d, "out")
-    name = os.path.basename(bad)
-    if command == "preprocess":
-        res = fm("preprocess", bad, "--k", 20, "--no-cache", "-q")
-    elif command == "match":
-        res = fm("match", bad, env["b"], "-o", out + ".txt", "--model", env["model"], "--tta", 0,
-                 "--cache-dir", env["cache"], "-q")
-    elif command == "eval":
-        res = fm("eval", bad, env["b"], env["map"], "--gt", "identity", "--csv", out + ".csv", "-q")
-    elif command == "transfer":
-        res = fm("transfer", bad, env["b"], env["map"], "--out-dir", out, "-q")
-    else:
-        data = os.path.join(d, "data")
-        os.makedirs(data, exist_ok=True)
-        for f in env["files"][:2]:
-            shutil.copy(f, data)
-        bad = make_case(data, MESH_CASES[case])
-        res = fm("train", "--data", data, "--steps", 2, "--k", 30, "--sample", 50, "--out", out + ".pt",
-                 "--cache-dir", env["cache"], "-q")
-    assert_one_line_error(res, 3, name)
-    assert not [p for p in os.listdir(d) if p.startswith("out")], os.listdir(d)
-    assert not leftovers(d)
+# ----------------------------------------------------------------------------- bad meshes: test_bad_input.py
 
 
 def test_train_on_a_missing_or_empty_folder(env, tmp_path):
@@ -262,13 +148,11 @@ def test_bad_map_through_eval_and_transfer(env, tmp_path, command, case):
     d = str(tmp_path)
     bad = make_case(d, MAP_CASES[case])
     out = os.path.join(d, "out")
-    t0 = time.perf_counter()
     if command == "eval":
         res = fm("eval", env["a"], env["b"], bad, "--gt", "identity", "--csv", out + ".csv",
                  "--plot", out + ".png", "-q")
     else:
         res = fm("transfer", env["a"], env["b"], bad, "--out-dir", out, "--png", "-q")
-    assert time.perf_counter() - t0 < 10
     assert_one_line_error(res, 3, os.path.basename(bad))
     assert not [p for p in os.listdir(d) if p.startswith("out")], os.listdir(d)
     assert not leftovers(d)
@@ -372,7 +256,7 @@ def test_bad_checkpoint_through_train_resume(env, tmp_path, case):
 # ----------------------------------------------------------------------------- bad output locations
 
 
-def test_outputs_in_impossible_locations(env, tmp_path):
+def test_outputs_in_impossible_locations(env, tmp_path, monkeypatch):
     """An output under a regular file (or that is a folder): exit 3 before any work, nothing written."""
     under = os.path.join(env["afile"], "sub", "x")
     m = ("--model", env["model"], "--tta", 0, "--cache-dir", env["cache"], "-q")
@@ -393,12 +277,22 @@ def test_outputs_in_impossible_locations(env, tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(f"{env['a']} {env['b']}\n")
     cases.append(("match", "--pairs", pairs, "--out-dir", under, *m))
+    def no_work(*a, **kw):  # the check comes before any work: reaching it is a failure (exit 1)
+        raise AssertionError("the work started before the output was checked")
+
+    import fmatch_cli.evaluate
+    import fmatch_cli.match
+    import fmatch_cli.train
+    import fmatch_cli.transfer
+
+    for target in (fmatch_cli.match.Matcher, fmatch_cli.train.Trainer):
+        monkeypatch.setattr(target, "__init__", no_work)
+    monkeypatch.setattr(fmatch_cli.evaluate, "load_ground_truth", no_work)
+    monkeypatch.setattr(fmatch_cli.transfer, "transfer", no_work)
     for args in cases:
-        t0 = time.perf_counter()
         res = fm(*args)
         assert_one_line_error(res, 3)
         assert "cannot write" in res[2], (args, res[2])
-        assert time.perf_counter() - t0 < 10, args  # before the work (train: before 100000 steps)
     assert not os.path.exists(ok)
     assert sorted(os.listdir(tmp_path)) == ["ok_ba.txt", "pairs.txt"]
     assert not leftovers(tmp_path)
@@ -418,15 +312,23 @@ def test_unwritable_cache_is_only_a_warning(env, tmp_path):
     assert "fmatch: warning: cannot write cache entry" in err and "Traceback" not in err
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into read-only folders")
-def test_read_only_folder(env, tmp_path):
+def test_read_only_folder(env, tmp_path, monkeypatch):
+    """An output in a read-only folder: exit 3 before any work. Root may write anywhere, so there
+    the permission check is made to answer as it does for other users (os.access denies)."""
     ro = tmp_path / "ro"
     os.makedirs(ro)
     os.chmod(ro, 0o555)
+    if os.geteuid() == 0:
+        import fmatch_cli.io_maps as io_maps
+
+        real = os.access
+        monkeypatch.setattr(io_maps.os, "access",
+                            lambda p, mode, **kw: False if os.path.abspath(p) == str(ro) else real(p, mode, **kw))
     try:
         res = fm("match", env["a"], env["b"], "-o", ro / "x.txt", "--model", env["model"], "--tta", 0,
                  "--cache-dir", env["cache"], "-q")
         assert_one_line_error(res, 3, "not writable")
+        assert os.listdir(ro) == []
     finally:
         os.chmod(ro, 0o755)
 
@@ -434,14 +336,6 @@ def test_read_only_folder(env, tmp_path):
 # ----------------------------------------------------------------------------- property tests
 
 
-def _valid_files():
-    mesh = trimesh.Trimesh(V, F, process=False)
-    obj = "".join("v %.17g %.17g %.17g\n" % tuple(v) for v in V) + "".join("f %d %d %d\n" % tuple(f + 1) for f in F)
-    return {".off": off_text(V, F).encode(), ".obj": obj.encode(),
-            ".ply": mesh.export(file_type="ply"), ".stl": mesh.export(file_type="stl")}
-
-
-VALID = _valid_files()
 VALID_MAP = {".txt": _text(range(len(V))), ".npy": _npy(np.arange(len(V), dtype=np.int64))}
 _PROP_DIR = tempfile.mkdtemp(prefix="fmatch-props-")
 
@@ -451,50 +345,6 @@ def _write(ext, data):
     with open(path, "wb") as fh:
         fh.write(data)
     return path
-
-
-def _load_mesh_or_input_error(path):
-    try:
-        m = load_mesh(path)
-    except InputError as exc:
-        assert "\n" not in str(exc) and "x." in str(exc)
-        return
-    assert m.vertices.ndim == 2 and m.vertices.shape[1] == 3 and np.isfinite(m.vertices).all()
-    assert len(m.faces) == 0 or (m.faces.min() >= 0 and m.faces.max() < m.n_vertices)
-    assert m.to_cleaned.shape[0] == m.n_original
-
-
-@PROPS
-@given(ext=st.sampled_from(sorted(VALID)), data=st.binary(max_size=3000))
-def test_mesh_readers_on_random_bytes(ext, data):
-    _load_mesh_or_input_error(_write(ext, data))
-
-
-OFF_ALPHABET = "OFF0123456789  \n\n.-+eEnaif#x\r\t"
-
-
-@PROPS
-@given(ext=st.sampled_from([".off", ".obj"]), body=st.text(OFF_ALPHABET + "vf/", max_size=400))
-def test_text_mesh_readers_on_mesh_like_text(ext, body):
-    head = "OFF\n" if ext == ".off" else ""
-    _load_mesh_or_input_error(_write(ext, (head + body).encode()))
-
-
-@PROPS
-@given(ext=st.sampled_from(sorted(VALID)), frac=st.floats(0, 1))
-def test_mesh_readers_on_truncated_files(ext, frac):
-    data = VALID[ext]
-    _load_mesh_or_input_error(_write(ext, data[: int(frac * len(data))]))
-
-
-@PROPS
-@given(ext=st.sampled_from(sorted(VALID)),
-       edits=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=8))
-def test_mesh_readers_on_corrupted_files(ext, edits):
-    data = bytearray(VALID[ext])
-    for pos, byte in edits:
-        data[int(pos * len(data))] = byte
-    _load_mesh_or_input_error(_write(ext, bytes(data)))
 
 
 def _read_map_or_input_error(path, n):
@@ -530,11 +380,17 @@ def test_ground_truth_readers_on_random_bytes(ext, data):
     path = _write(ext, data)
     try:
         if ext == ".baryc_gt":
-            read_baryc_gt(path, n_faces_full=len(F))
+            face, weights = read_baryc_gt(path, n_faces_full=len(F))
         else:
-            read_vertex_list(path, n_vertices=len(V))
+            idx = read_vertex_list(path, n_vertices=len(V))
     except InputError as exc:
         assert "\n" not in str(exc)
+        return
+    if ext == ".baryc_gt":  # what was read is usable: faces in range, finite weights, one row each
+        assert face.dtype.kind == "i" and weights.shape == (len(face), 3) and np.isfinite(weights).all()
+        assert len(face) == 0 or (face.min() >= 0 and face.max() < len(F))
+    else:
+        assert idx.dtype == np.int64 and idx.ndim == 1 and (len(idx) == 0 or (idx.min() >= 0 and idx.max() < len(V)))
 
 
 @pytest.fixture(scope="module")
@@ -553,9 +409,16 @@ def test_checkpoint_reader_on_random_truncated_and_corrupted_files(checkpoint_by
     data = junk if use_junk else bytes(data[: int(frac * len(data))])
     path = _write(".pt", data)
     try:
-        load_model(path)
+        model, cfg = load_model(path)
     except CheckpointError as exc:
         assert "\n" not in str(exc)
+        return
+    # a file that still loads (an edit in padding or inside a weight) gives the whole model
+    original = torch.load(io.BytesIO(checkpoint_bytes), weights_only=True)["model"]
+    state = model.state_dict()
+    assert set(state) == set(original)
+    assert all(state[k].shape == original[k].shape for k in original)
+    assert int(cfg["k"]) == 30
 
 
 # ----------------------------------------------------------------------------- interruption and concurrency

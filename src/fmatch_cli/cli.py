@@ -145,7 +145,7 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
                    "[default: DATA/train.txt where it exists].")
 @click.option("--steps", default=5000, show_default=True, type=click.IntRange(1),
               help="Training steps (one random pair each); also the length of the cosine schedule.")
-@click.option("--out", "-o", "out", default="fmatch_model.pt", show_default=True, type=click.Path(dir_okay=False),
+@click.option("--out", "-o", "out", default="fmatch_model.pt", show_default=True, type=click.Path(),
               help="Checkpoint file (written every --checkpoint-every seconds and at the end).")
 @click.option("--resume", is_flag=True,
               help="Continue exactly from --out (model, optimiser, schedule, random state) when it exists.")

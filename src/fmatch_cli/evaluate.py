@@ -463,11 +463,9 @@ def mesh_geodesics(mesh_b, method="dijkstra", cache_dir=None, on_progress=None) 
                              on_progress=on_progress)
 
 
-def evaluate_pair(mesh_a, mesh_b, p2p_ab, gt_a, gt_b, geo: GeodesicDistances | None = None,
-                  method="dijkstra", a_name="A", b_name="B") -> PairResult:
-    """Errors of a map between two loaded `Mesh` values (indices in the users' file order)."""
-    if geo is None:
-        geo = mesh_geodesics(mesh_b, method)
+def evaluate_pair(mesh_a, mesh_b, p2p_ab, gt_a, gt_b, geo: GeodesicDistances, a_name="A", b_name="B") -> PairResult:
+    """Errors of a map between two loaded `Mesh` values (indices in the users' file order);
+    geo: distances on B (`mesh_geodesics(mesh_b)`), shared by the pairs into B."""
     p2p = np.asarray(p2p_ab, dtype=np.int64)
     if len(p2p) != mesh_a.n_original:
         raise InputError(f"map has {len(p2p)} entries but A has {mesh_a.n_original} vertices")
@@ -486,7 +484,7 @@ def shape_stem(path) -> str:
 
 
 def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=None,
-                     on_pair=None, on_progress=None) -> list:
+                     on_pair=None) -> list:
     """Evaluate ``pred_dir/<a>__<b>.txt|.npy`` for each (a, b) of ``pairs``.
 
     Layout: ``data_dir/off/<name>.off`` and ``data_dir/corres/<name>.vts``. Pairs are
@@ -531,7 +529,7 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
             p2p = read_map(pred, n_source=ma.n_original, n_target=mb.n_original, source_name=a)
             if geo_for != b:
                 geo = None  # free the previous shape's rows first
-                geo = mesh_geodesics(mb, method, cache_dir=cache_dir, on_progress=on_progress)
+                geo = mesh_geodesics(mb, method, cache_dir=cache_dir)
                 geo_for = b
                 src = np.unique(mb.to_cleaned[gtb])
                 if len(src) * geo.n * 4 <= geo.keep_bytes:

@@ -303,7 +303,7 @@ def _check_length(path, arr, n, what, of):
         _fail(path, f"{what} has {len(arr)} entries but {of} has {n} vertices")
 
 
-def _check_range(path, arr, n, where, hint=""):
+def _check_range(path, arr, n, where):
     if n is None:
         bad = arr < 0
     else:
@@ -311,7 +311,7 @@ def _check_range(path, arr, n, where, hint=""):
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
         rng = f"[0, {n - 1}]" if n is not None else ">= 0"
-        _fail(path, f"{where(k)}: index {arr[k]} out of range (must be in {rng}{hint})")
+        _fail(path, f"{where(k)}: index {arr[k]} out of range (must be in {rng})")
 
 
 # ----------------------------------------------------------------------------- maps
@@ -339,19 +339,16 @@ def read_map(path, n_source: int | None = None, n_target: int | None = None,
 # ----------------------------------------------------------------------------- ground truth
 
 
-def read_vertex_list(path, n_vertices: int | None = None, one_based: bool | None = None) -> np.ndarray:
-    """Read a ground-truth vertex list, returned 0-based.
-
-    The base follows the extension unless ``one_based`` is given: ``.vts`` is
-    1-based, ``.txt`` and ``.npy`` are 0-based.
+def read_vertex_list(path, n_vertices: int | None = None) -> np.ndarray:
+    """Read a ground-truth vertex list, returned 0-based. The base follows the extension:
+    ``.vts`` is 1-based, ``.txt`` and ``.npy`` are 0-based.
     """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in GT_EXTENSIONS:
         _fail(path, f"unsupported ground-truth file type '{ext or '(none)'}' "
                     "(use .vts (1-based), .txt or .npy (0-based), or .baryc_gt)")
-    if one_based is None:
-        one_based = ext == ".vts"
+    one_based = ext == ".vts"
     arr, where = _read_column(path, "vertex indices", integer=True)
     if one_based:
         arr = arr - 1

@@ -393,7 +393,7 @@ def edges_of(vertices, faces, k_nn=30):
     return _sym_unique(src, nbr.ravel(), n)
 
 
-def gradient_operators(vertices, faces, normals=None, eps=1e-5):
+def gradient_operators(vertices, faces, eps=1e-5):
     """Sparse tangent gradient operators (grad_x, grad_y), each (n, n).
 
     As DiffusionNet's build_grad: for a function f, (grad_x f)[i], (grad_y f)[i] are the
@@ -404,8 +404,7 @@ def gradient_operators(vertices, faces, normals=None, eps=1e-5):
     """
     v = np.asarray(vertices, dtype=np.float64)
     n = len(v)
-    if normals is None:
-        normals = vertex_normals(v, faces)
+    normals = vertex_normals(v, faces)
     bx, by = tangent_frames(normals)
     src, dst = edges_of(v, faces)
     dvec = v[dst] - v[src]

@@ -75,15 +75,14 @@ def training_files(data: str, split: str | None = None) -> list[str]:
 
 
 def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample: int, generator,
-                   weights=None, augment=False, partial_y=None):
+                   weights=None, augment=False):
     """Features, both functional maps and the sampled unsupervised loss of one pair."""
     F_x = model.features(ops_x, augment=augment)
     F_y = model.features(ops_y, augment=augment)
     C_xy, C_yx = model.fmaps(F_x, F_y, ops_x, ops_y)
     smp_x = sample_shape(ops_x, sample, generator)
     smp_y = sample_shape(ops_y, sample, generator)
-    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, partial_y=partial_y,
-                     ops_x=ops_x, ops_y=ops_y)
+    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, ops_x=ops_x, ops_y=ops_y)
 
 
 def _lr_lambda(cfg: TrainConfig):

@@ -59,12 +59,11 @@ class ShapeOps:
         return int(self.mass.shape[0])
 
     @classmethod
-    def from_shape(cls, s, device=None, k: int | None = None) -> "ShapeOps":
-        k = k or s.k
+    def from_shape(cls, s, device=None) -> "ShapeOps":
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
-        evecs = t(s.evecs[:, :k])
+        evecs = t(s.evecs)
         mass = t(s.mass)
-        return cls(mass=mass, evals=t(s.evals[:k]), evecs=evecs,
+        return cls(mass=mass, evals=t(s.evals), evecs=evecs,
                    evecs_trans=(evecs * mass[:, None]).T.contiguous(),
                    grad_x=sparse_to_torch(s.grad_x, device), grad_y=sparse_to_torch(s.grad_y, device),
                    wks=t(s.wks), xyz=t(s.vertices), stiffness=sparse_to_torch(s.stiffness, device))
