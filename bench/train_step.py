@@ -1,6 +1,6 @@
 """Time one training step of fmatch against a straightforward reference step, in one run.
 
-    python bench/train_step.py [--data DIR] [--repeats 5] [--sample 1000]
+    python bench/train_step.py [--data DIR] [--repeats 5] [--sample 800]
 
 Both steps: DiffusionNet on two ~5k-vertex shapes, both functional maps (k=200, c=256),
 bij/orth/couple/contrast losses, backward, Adam. fmatch: sampled soft maps, one batched
@@ -34,7 +34,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", "../shared/data"))
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--sample", type=int, default=1000)
+    ap.add_argument("--sample", type=int, default=800)  # fmatch train's default
     args = ap.parse_args()
     torch.set_num_threads(1)
     files = shapes(args.data)

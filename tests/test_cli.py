@@ -112,3 +112,60 @@ def test_split_files_of_the_benchmark_data(fmatch_data):
     faust = os.path.join(fmatch_data, "FAUST_r")
     if os.path.isdir(faust):
         assert find_split(faust) is None  # no split file: train warns and uses every shape
+
+
+def _documented_invocations(text):
+    """(command, [option tokens]) of each `fmatch COMMAND ...` in a Markdown text: code-block
+    lines (indented or fenced, with backslash continuations) and inline code spans."""
+    import re
+
+    found, lines, fenced, i = [], text.splitlines(), False, 0
+    while i < len(lines):
+        line = lines[i]
+        if line.strip().startswith("```"):
+            fenced = not fenced
+        elif (fenced or line.startswith("    ")) and line.strip().startswith("fmatch "):
+            cmd = line.strip()
+            while cmd.endswith("\\") and i + 1 < len(lines):
+                i += 1
+                cmd = cmd[:-1] + " " + lines[i].strip()
+            found.append(cmd.split("#")[0])
+        else:
+            found += re.findall(r"`(fmatch [^`]+)`", line)
+        i += 1
+    out = []
+    for cmd in found:
+        words = cmd.split()
+        if len(words) < 2 or words[1] not in cli.commands:
+            continue
+        opts = []
+        for w in words[2:]:
+            for part in w.strip("[](),|").split("/"):
+                if re.fullmatch(r"--?[a-z][a-z0-9-]*", part):
+                    opts.append(part)
+        out.append((words[1], opts))
+    return out
+
+
+def test_documented_commands_use_real_options():
+    """Every option that README.md or docs/ show in an `fmatch COMMAND ...` line is an option of
+    that command (docs/ also uses no deprecated name outside the table of renamed options)."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    docs = os.path.join(repo, "docs")
+    pages = [os.path.join(repo, "README.md")] + [os.path.join(docs, f) for f in sorted(os.listdir(docs))
+                                                  if f.endswith(".md")]
+    checked = 0
+    for page in pages:
+        with open(page, encoding="utf-8") as fh:
+            text = fh.read()
+        if page.endswith("cli.md"):  # its table of renamed options names the old ones on purpose
+            text = "\n".join(ln for ln in text.splitlines() if not ln.startswith("|"))
+        for name, opts in _documented_invocations(text):
+            params = [p for p in cli.commands[name].params if isinstance(p, click.Option)]
+            known = {o: p.hidden for p in params for o in p.opts + p.secondary_opts} | {"-h": False, "--help": False}
+            for o in opts:
+                assert o in known, f"{os.path.basename(page)}: fmatch {name} has no option {o}"
+                if page != pages[0]:
+                    assert not known[o], f"{os.path.basename(page)}: fmatch {name} {o} is a deprecated name"
+                checked += 1
+    assert checked > 10

@@ -29,7 +29,7 @@ def _showwarning(message, category, filename, lineno, file=None, line=None):
         click.echo(f"fmatch: warning: {message}", err=True)
 
 
-def common_options(cache: bool = True, device: bool = True):
+def common_options(cache: bool = True, device: bool = True, cache_of: str = "spectral data"):
     """The shared options, each only where the command uses it: --quiet everywhere; --cache-dir
     and --no-cache where spectra (or exact geodesics) are cached; --device where a network runs.
     The wrapped function gets cache_dir (None with --no-cache), quiet and, with device, device."""
@@ -50,9 +50,9 @@ def common_options(cache: bool = True, device: bool = True):
             w = click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                              show_default=True, help="Where the network runs (auto: cuda when available).")(w)
         if cache:
-            w = click.option("--no-cache", is_flag=True, help="Do not read or write the cache.")(w)
+            w = click.option("--no-cache", is_flag=True, help=f"Do not read or write the cache of {cache_of}.")(w)
             w = click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
-                             help="Cache folder [default: $FMATCH_CACHE or ~/.cache/fmatch].")(w)
+                             help=f"Cache folder of {cache_of} [default: $FMATCH_CACHE or ~/.cache/fmatch].")(w)
         return w
 
     return decorate
@@ -206,6 +206,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
                                    dirichlet=w_dirichlet),
                       checkpoint_every=checkpoint_every)
     con = _console()
+    if resume and not os.path.exists(out):
+        _console().print(f"--resume: {out} does not exist yet, so this is a new run")
     names = [os.path.splitext(os.path.basename(f))[0] for f in files]
     con.print(f"training on {len(files)} shapes ({names[0]} ... {names[-1]}), {steps} steps -> {out}")
     with progress(quiet) as bar:
@@ -423,7 +425,7 @@ class _nullcontext:
 @click.option("--csv", "csv_path", type=click.Path(dir_okay=False), help="Write per-pair results as CSV.")
 @click.option("--plot", type=click.Path(dir_okay=False), help="Write the PCK curve as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
-@common_options(device=False)
+@common_options(device=False, cache_of="exact geodesics (--geodesic exact)")
 def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path, plot, as_json,
           cache_dir, quiet):
     """Mean geodesic error (x100, unit area), PCK and AUC of maps A -> B.
