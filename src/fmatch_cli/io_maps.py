@@ -47,7 +47,7 @@ def pair_output_name(a: str, b: str, ext: str = ".txt") -> str:
     def stem(s):
         s = os.path.basename(os.fspath(s))
         root, e = os.path.splitext(s)
-        return root if e.lower() in (".off", ".obj", ".ply", ".stl") else s
+        return root if e.lower() in (".off", ".obj", ".ply", ".stl", ".glb", ".gltf") else s
 
     ext = ext if ext.startswith(".") else "." + ext
     return f"{stem(a)}{PAIR_SEPARATOR}{stem(b)}{ext}"
@@ -156,12 +156,17 @@ def _fail(path, msg):
     raise InputError(f"{path}: {msg}")
 
 
-def _read_text(path) -> str:
-    with reading(path):
+def read_text(path, kind: str = "file", binary: str = "binary data in a text file (a .npy file needs the "
+              ".npy extension)", nonempty: bool = False) -> str:
+    """The text of a file (UTF-8, bad bytes replaced); a one-line InputError when it cannot be
+    read, holds NUL bytes (message `binary`) or, with nonempty, holds only white space."""
+    with reading(path, kind):
         with open(path, "rb") as fh:
             data = fh.read()
-    if b"\x00" in data[:4096]:
-        _fail(path, "binary data in a text file (a .npy file needs the .npy extension)")
+    if nonempty and not data.strip():
+        _fail(path, "file is empty")
+    if b"\x00" in data:
+        _fail(path, binary)
     return data.decode("utf-8", errors="replace")
 
 
@@ -281,7 +286,7 @@ def _read_column(path, what, integer):
             _fail(path, f"expected numbers, got dtype {arr.dtype}")
         arr = arr.astype(np.float64)
     else:
-        toks, lines = _rows(path, _read_text(path), 1, what)
+        toks, lines = _rows(path, read_text(path), 1, what)
         arr = _to_float(path, toks, lines)
 
         def where(k):
@@ -298,7 +303,7 @@ def _check_length(path, arr, n, what, of):
         _fail(path, f"{what} has {len(arr)} entries but {of} has {n} vertices")
 
 
-def _check_range(path, arr, n, where, hint=""):
+def _check_range(path, arr, n, where):
     if n is None:
         bad = arr < 0
     else:
@@ -306,7 +311,7 @@ def _check_range(path, arr, n, where, hint=""):
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
         rng = f"[0, {n - 1}]" if n is not None else ">= 0"
-        _fail(path, f"{where(k)}: index {arr[k]} out of range (must be in {rng}{hint})")
+        _fail(path, f"{where(k)}: index {arr[k]} out of range (must be in {rng})")
 
 
 # ----------------------------------------------------------------------------- maps
@@ -334,19 +339,16 @@ def read_map(path, n_source: int | None = None, n_target: int | None = None,
 # ----------------------------------------------------------------------------- ground truth
 
 
-def read_vertex_list(path, n_vertices: int | None = None, one_based: bool | None = None) -> np.ndarray:
-    """Read a ground-truth vertex list, returned 0-based.
-
-    The base follows the extension unless ``one_based`` is given: ``.vts`` is
-    1-based, ``.txt`` and ``.npy`` are 0-based.
+def read_vertex_list(path, n_vertices: int | None = None) -> np.ndarray:
+    """Read a ground-truth vertex list, returned 0-based. The base follows the extension:
+    ``.vts`` is 1-based, ``.txt`` and ``.npy`` are 0-based.
     """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in GT_EXTENSIONS:
         _fail(path, f"unsupported ground-truth file type '{ext or '(none)'}' "
                     "(use .vts (1-based), .txt or .npy (0-based), or .baryc_gt)")
-    if one_based is None:
-        one_based = ext == ".vts"
+    one_based = ext == ".vts"
     arr, where = _read_column(path, "vertex indices", integer=True)
     if one_based:
         arr = arr - 1
@@ -366,7 +368,7 @@ def read_vertex_list(path, n_vertices: int | None = None, one_based: bool | None
 def read_baryc_gt(path, n_partial: int | None = None, n_faces_full: int | None = None):
     """Read a SHREC'16 ``.baryc_gt``: returns (face 0-based (n,), weights (n, 3))."""
     path = os.fspath(path)
-    toks, lines = _rows(path, _read_text(path), 4, "rows")
+    toks, lines = _rows(path, read_text(path), 4, "rows")
     arr = _to_float(path, toks, lines)
 
     def where(k):
@@ -412,7 +414,7 @@ def read_labels(path, n_vertices: int | None = None, of: str = "the mesh") -> np
 def read_pairs(path) -> list:
     """Pairs file: one ``nameA nameB`` per line (whitespace separated, ``#`` comments)."""
     path = os.fspath(path)
-    toks, lines = _rows(path, _read_text(path), 2, "pairs")
+    toks, lines = _rows(path, read_text(path), 2, "pairs")
     out = []
     for (a, b), no in zip(toks, lines):
         if PAIR_SEPARATOR in a or PAIR_SEPARATOR in b or os.sep in a or os.sep in b:

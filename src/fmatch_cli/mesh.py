@@ -4,12 +4,14 @@ Everything downstream works on the cleaned mesh; `Mesh.kept` maps each cleaned
 vertex to the user's original vertex index, and `Mesh.to_cleaned` maps each
 original vertex to a cleaned one, so outputs always refer to the user's file.
 
-The readers (OFF, OBJ, PLY ascii/binary, STL ascii/binary) are our own: they keep
-the file's vertex order, triangulate polygons as fans, and check every count
+The readers of OFF, OBJ, PLY (ascii/binary) and STL (ascii/binary) are our own: they
+keep the file's vertex order, triangulate polygons as fans, and check every count
 against the bytes actually present *before* allocating anything, so a header
 announcing absurd counts, a truncated body or garbage gives a one-line
-`InputError` naming the file. `validate` is the single place where geometry is
-checked and repaired.
+`InputError` naming the file. glTF/GLB, a scene format with buffers, accessors and
+transforms, is read by trimesh (process=False keeps the buffer's vertex order);
+docs/formats.md says why. `validate` is the single place where geometry is checked
+and repaired.
 
 Conventions (see the README's "Input meshes"):
 - a file with vertices and no faces (OFF with 0 faces, OBJ without `f` lines,
@@ -27,8 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError, reading
+from .io_maps import read_text
 
-MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
+MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl", ".glb", ".gltf")
+MAX_GLTF_BYTES = 2 << 30  # a glTF/GLB larger than this is refused before trimesh reads it
 
 # Largest coordinate magnitude accepted (areas must not overflow float64).
 MAX_COORD = 1e100
@@ -90,10 +94,7 @@ def _read_bytes(path) -> bytes:
 
 
 def _read_text(path) -> str:
-    data = _read_bytes(path)
-    if b"\x00" in data:
-        _fail(path, "not a text mesh file (binary data)")
-    return data.decode("utf-8", errors="replace")
+    return read_text(path, "mesh file", "not a text mesh file (binary data)", nonempty=True)
 
 
 def _floats(path, tokens, what):
@@ -538,15 +539,47 @@ def _weld(path, corners):
     return corners[first[order]], rank[inv.reshape(-1)].reshape(-1, 3)
 
 
-def read_with_trimesh(path):
-    """Kept for compatibility: PLY and STL now use our own strict readers."""
-    return read_ply(path) if path.lower().endswith(".ply") else read_stl(path)
+# ----------------------------------------------------------------------------- glTF / GLB
+
+
+def read_gltf(path):
+    """glTF 2.0 (.gltf with its buffers, or binary .glb) through trimesh, process=False: the
+    vertices in buffer order, primitive after primitive, with the scene's transforms applied;
+    a scene without triangles is an error. Every failure is one InputError line."""
+    import logging
+
+    import trimesh
+
+    with reading(path, "mesh file"):
+        size = os.path.getsize(path)
+        with open(path, "rb"):
+            pass
+    if size == 0:
+        _fail(path, "file is empty")
+    if size > MAX_GLTF_BYTES:
+        _fail(path, f"glTF file of {size} bytes is larger than the {MAX_GLTF_BYTES} accepted")
+    log = logging.getLogger("trimesh")
+    was, log.disabled = log.disabled, True  # its log lines would be more than the one error line
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+        verts = np.asarray(loaded.vertices, dtype=np.float64)
+        faces = np.asarray(loaded.faces, dtype=np.int64)
+    except Exception as exc:  # trimesh raises many kinds; all mean an unreadable file
+        msg = (str(exc).splitlines() or [type(exc).__name__])[0][:120]
+        _fail(path, f"cannot read glTF ({msg})")
+    finally:
+        log.disabled = was
+    if len(verts) == 0:
+        _fail(path, "glTF file has no mesh (no vertices)")
+    return verts, faces.reshape(-1, 3)
 
 
 # ----------------------------------------------------------------------------- validation
 
 
-def _face_areas(v, f):
+def face_areas(v, f) -> np.ndarray:
+    """(m,) area of each triangle of vertices v (n, 3) and faces f (m, 3)."""
+    v, f = np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
@@ -559,14 +592,12 @@ def unique_edges(faces, n):
     return np.stack([uk // n, uk % n], axis=1), counts
 
 
-def _components(n, f):
+def components(n, edges):
+    """(count, labels (n,)) of the connected pieces of the graph with undirected edges (E, 2)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    if len(f) == 0:
-        return 1, np.zeros(n, int)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    g = sp.coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+    g = sp.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
     return connected_components(g, directed=False)
 
 
@@ -593,7 +624,7 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
             _fail(path, f"face index {int(faces.max())} out of range (the mesh has {n0} vertices, "
                         f"indices must be in [0, {n0 - 1}])")
         repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-        areas = _face_areas(verts, faces)
+        areas = face_areas(verts, faces)
         scale = max(float(np.ptp(verts, axis=0).max()), 1e-300)
         zero = areas <= 1e-14 * scale * scale
         degenerate = repeated | zero
@@ -654,12 +685,12 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
     non_manifold = open_surface = False
     ncomp = 1
     if not point_cloud:
-        _, counts = unique_edges(f, len(v))
+        edges, counts = unique_edges(f, len(v))
         open_surface = bool((counts == 1).any())
         if (counts > 2).any():
             non_manifold = True
             warnings.append(f"{int((counts > 2).sum())} non-manifold edges: using the robust Laplacian")
-        ncomp, labels = _components(len(v), f)
+        ncomp, labels = components(len(v), edges)
         if ncomp > 1:
             sizes = np.sort(np.bincount(labels))[::-1]
             warnings.append(f"mesh has {ncomp} disconnected pieces (vertices: "
@@ -669,11 +700,12 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
                 warnings=warnings, non_manifold=non_manifold, open_surface=open_surface, n_components=int(ncomp))
 
 
-_READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl}
+_READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl, ".glb": read_gltf,
+            ".gltf": read_gltf}
 
 
 def load_mesh(path, min_vertices: int = 3) -> Mesh:
-    """Read and validate a mesh file (.off, .obj, .ply, .stl); InputError on bad input."""
+    """Read and validate a mesh file (.off, .obj, .ply, .stl, .glb, .gltf); InputError on bad input."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in MESH_EXTENSIONS:
