@@ -107,6 +107,21 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertFalse(looks_partial(closed, 0.5))  # closed: another scale, not a part
         res = Matcher(self.model, tta=0, cache_dir=self.cache).match(path, self.files[0])
         self.assertTrue(res.info["partial"])
+        # the region of B it covers: found for a partial A, written with --coverage
+        n_b = load_mesh(self.files[0]).n_original
+        self.assertEqual(res.coverage_b.shape, (n_b,))
+        self.assertAlmostEqual(res.info["coverage"]["area_fraction"], ratio, delta=0.05)
+        self.assertIsNone(Matcher(self.model, tta=0, cache_dir=self.cache).match(
+            self.files[1], self.files[0]).coverage_b)
+        out, cov = os.path.join(self.tmp.name, "p.txt"), os.path.join(self.tmp.name, "cov.npy")
+        r = self.run_match(path, self.files[0], "-o", out, "--tta", "0", "--coverage", cov, "--json")
+        self.assertEqual(r.returncode, 0, r.stderr)
+        mask = np.load(cov, allow_pickle=False)
+        self.assertEqual(mask.shape, (n_b,))
+        self.assertTrue(set(np.unique(mask)) <= {0, 1})
+        self.assertEqual(int(mask.sum()), __import__("json").loads(r.stdout)["coverage"]["vertices"])
+        r = self.run_match(path, self.files[0], "-o", out, "--coverage", os.path.join(self.tmp.name, "c.ply"))
+        self.assertEqual(r.returncode, 2)
 
     def test_tta_changes_nothing_on_disk_and_runs(self):
         m = Matcher(self.model, tta=2, cache_dir=self.cache)

@@ -230,6 +230,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--partial/--full", "partial", default=None,
               help="A is a partial shape of B [default: detected: an open A with less than 90% of B's area].")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
+@click.option("--coverage", "coverage_out", type=click.Path(dir_okay=False),
+              help="Write the region of B that A covers: one 0/1 per vertex of B (.txt or .npy) "
+                   "[found for a partial A anyway and summarised in --json].")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
 @click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
@@ -238,7 +241,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json, pairs, data, out_dir, fmt, jobs, shard,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, fmap, partial, as_json,
+          coverage_out, pairs, data, out_dir, fmt, jobs, shard,
           cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -261,6 +265,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
         if not out_dir:
             raise click.UsageError("--pairs needs --out-dir")
+        if coverage_out:
+            raise click.UsageError("--coverage writes one file for one pair; not with --pairs")
         todo = take_shard(resolve_pairs(pairs, data), shard)
         check_writable(out_dir, folder=True)
         jobs_ = batch_jobs(todo, out_dir, "." + fmt, both)
@@ -289,14 +295,19 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     if os.path.splitext(out)[1].lower() not in (".txt", ".npy"):
         raise click.UsageError(f"-o {out}: use a .txt or .npy file")
     root, ext = os.path.splitext(out)
-    for p in (out, root + "_ba" + ext if both else None, fmap):
+    if coverage_out and os.path.splitext(coverage_out)[1].lower() not in (".txt", ".npy"):
+        raise click.UsageError(f"--coverage {coverage_out}: use a .txt or .npy file")
+    for p in (out, root + "_ba" + ext if both else None, fmap, coverage_out):
         if p:
             check_writable(p)  # before the work, and so that no output is left without the others
     matcher = Matcher(**kwargs)
     with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
-        res = matcher.match(meshes[0], meshes[1], both=both, partial=partial)
+        res = matcher.match(meshes[0], meshes[1], both=both, partial=partial, coverage=True if coverage_out else None)
     write_map(out, res.p2p_ab)
     written = [out]
+    if coverage_out:
+        write_map(coverage_out, res.coverage_b.astype(np.int64))
+        written.append(coverage_out)
     if both:
         root, ext = os.path.splitext(out)
         write_map(root + "_ba" + ext, res.p2p_ba)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
+from .coverage import coverage_mask, coverage_summary
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
@@ -33,6 +34,7 @@ class MatchResult:
     p2p_ab: np.ndarray                      # (n_a original,) vertices of B
     p2p_ba: np.ndarray | None = None        # (n_b original,) vertices of A, with --both
     C_ba: np.ndarray | None = None          # (k, k) functional map B -> A coefficients
+    coverage_b: np.ndarray | None = None    # (n_b original,) bool, the part of B a partial A covers
     seconds: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
@@ -214,7 +216,10 @@ class Matcher:
         mesh, shape, _ = load_shape(path, self.k, self.cache_dir)
         return mesh, ShapeOps.from_shape(shape, self.device)
 
-    def match(self, path_a, path_b, both: bool = False, partial: bool | None = None) -> MatchResult:
+    def match(self, path_a, path_b, both: bool = False, partial: bool | None = None,
+              coverage: bool | None = None) -> MatchResult:
+        """p2p_ab (and p2p_ba with `both`). coverage: also find the region of B that A covers
+        (coverage.coverage_mask) [default: for a partial A]."""
         t = {"start": time.perf_counter()}
         mesh_a, ops_a = self._shape(path_a)
         mesh_b, ops_b = self._shape(path_b)
@@ -248,6 +253,12 @@ class Matcher:
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
                           C_ba=C_ba.cpu().numpy(), info=info)
+        if partial if coverage is None else coverage:  # by default for a partial A
+            mask_b = coverage_mask(p2p_ab.cpu().numpy(), mesh_b.vertices, mesh_b.faces,
+                                   area_fraction=area_ratio if partial else None)
+            res.coverage_b = mask_b[mesh_b.to_cleaned]
+            info["coverage"] = dict(coverage_summary(mask_b, mesh_b.vertices, mesh_b.faces),
+                                    vertices=int(res.coverage_b.sum()))  # of B's original vertices
         # network: TTA steps and the features; map: point-map extraction and refinement
         res.seconds = dict(preprocess=t["preprocess"] - t["start"], network=t["network"] - t["preprocess"],
                            map=t["map"] - t["network"], total=time.perf_counter() - t["start"])
