@@ -37,6 +37,11 @@ def save_checkpoint(path, model: FMatchModel, k: int, extra: dict | None = None,
     atomic_torch_save(obj, path)
 
 
+def installed_models() -> list:
+    """Names of the shipped models whose weights are installed, in SHIPPED's order."""
+    return [n for n, f in SHIPPED.items() if os.path.exists(os.path.join(SHIPPED_DIR, f))]
+
+
 def resolve_model(name_or_path: str | None) -> str:
     """A shipped model name ('faust', 'smal') or a file path -> a file path."""
     name = name_or_path or "faust"

@@ -206,7 +206,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @cli.command()
 @click.argument("meshes", nargs=-1, type=click.Path(), metavar="[A B]")
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="Output map A -> B (.txt or .npy).")
-@click.option("--model", default=None, help="Shipped model name (faust, smal) or a checkpoint file [default: faust].")
+@click.option("--model", default="auto", show_default=True,
+              help="Shipped model name (faust: humans, smal: animals), a checkpoint file, or auto: for each "
+                   "pair the shipped model whose unsupervised loss on it is lowest.")
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 30].")

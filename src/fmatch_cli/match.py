@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .checkpoint import load_model
+from .checkpoint import installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
+from .model_choice import AUTO, choose_model
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -204,7 +205,13 @@ class Matcher:
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn = sinkhorn
         if method == "network":
-            self.model, self.cfg = load_model(model, self.device)
+            # model None or "auto": every installed shipped model, one chosen per pair (model_choice)
+            names = (installed_models() or ["faust"]) if model in (None, AUTO) else [model]
+            loaded = {name: load_model(name, self.device) for name in names}
+            self.models = {name: m for name, (m, _) in loaded.items()}
+            self.model, self.cfg = loaded[names[0]]
+            if len({int(cfg["k"]) for _, cfg in loaded.values()}) > 1:
+                raise FmatchError("the shipped models use different numbers of eigenfunctions; choose one with --model")
             self.k = int(self.cfg["k"]) if k is None else k
             self.tta = DEFAULT_TTA if tta is None else tta
         elif method == "zoomout":
@@ -234,8 +241,13 @@ class Matcher:
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
-                                                scope=self.tta_scope)
+            name, losses = next(iter(self.models)), None
+            if len(self.models) > 1:
+                name, losses = choose_model(self.models, ops_a, ops_b, diag_a)
+                info["model_losses"] = losses
+            info["model"] = name
+            model, (F_a, F_b) = test_time_adapt(self.models[name], ops_a, ops_b, self.tta, self.sample,
+                                                partial_a=diag_a, scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
                 # one way for a partial A (no orthogonal map to average with) and for shapes over
