@@ -274,7 +274,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @cli.command()
 @click.argument("meshes", nargs=-1, type=click.Path(), metavar="[A B]")
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="Output map A -> B (.txt or .npy).")
-@click.option("--model", default=None, help="Shipped model name (faust, smal) or a checkpoint file [default: faust].")
+@click.option("--model", default="auto", show_default=True,
+              help="Shipped model name (faust: humans, smal: animals), a checkpoint file, or auto: for each "
+                   "pair the shipped model whose unsupervised loss on it is lowest.")
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 30].")
@@ -305,6 +307,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
               help="Print a JSON summary on stdout (batch: of the whole batch).")
 @click.option("--view", "view_page", type=click.Path(dir_okay=False),
               help="Also write an HTML page showing the match (see fmatch view).")
+@click.option("--coverage", "coverage_out", type=click.Path(dir_okay=False),
+              help="Write the region of B that A covers: one 0/1 per vertex of B (.txt or .npy) "
+                   "[found for a partial A anyway and summarised in --json]; single pair only.")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
 @click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
@@ -314,7 +319,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options()
 def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, both_old, fmap, partial,
-          as_json, view_page, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
+          as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
     import os
@@ -349,8 +354,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
             raise click.UsageError("--view writes the page of one pair (for a batch: fmatch eval --view-dir)")
         if not out_dir:
             raise click.UsageError("--pairs needs --out-dir")
-        if fmap:
-            raise click.UsageError("--fmap names one file: single pair only (not with --pairs)")
+        if fmap or coverage_out:
+            raise click.UsageError(f"{'--fmap' if fmap else '--coverage'} names one file: single pair only (not with --pairs)")
         import time
 
         t0 = time.perf_counter()
@@ -392,14 +397,20 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     if view_page and os.path.splitext(view_page)[1].lower() not in (".html", ".htm"):
         raise click.UsageError(f"--view {view_page}: use an .html file")
     root, ext = os.path.splitext(out)
-    for p in (out, root + "_ba" + ext if both else None, fmap, view_page):
+    if coverage_out and os.path.splitext(coverage_out)[1].lower() not in (".txt", ".npy"):
+        raise click.UsageError(f"--coverage {coverage_out}: use a .txt or .npy file")
+    for p in (out, root + "_ba" + ext if both else None, fmap, view_page, coverage_out):
         if p:
             check_writable(p)  # before the work, and so that no output is left without the others
     matcher = Matcher(**kwargs)
     with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
-        res = matcher.match(meshes[0], meshes[1], both=both or bool(view_page), partial=partial)
+        res = matcher.match(meshes[0], meshes[1], both=both or bool(view_page), partial=partial,
+                            coverage=True if coverage_out else None)
     write_map(out, res.p2p_ab)
     written = [out]
+    if coverage_out:
+        write_map(coverage_out, res.coverage_b.astype(np.int64))
+        written.append(coverage_out)
     if both:
         root, ext = os.path.splitext(out)
         write_map(root + "_ba" + ext, res.p2p_ba)

@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .checkpoint import load_model
+from .checkpoint import installed_models, load_model
+from .coverage import coverage_mask, coverage_summary
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
+from .model_choice import AUTO, choose_model
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -33,6 +35,7 @@ class MatchResult:
     p2p_ab: np.ndarray                      # (n_a original,) vertices of B
     p2p_ba: np.ndarray | None = None        # (n_b original,) vertices of A, with --both
     C_ba: np.ndarray | None = None          # (k, k) functional map B -> A coefficients
+    coverage_b: np.ndarray | None = None    # (n_b original,) bool, the part of B a partial A covers
     seconds: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
@@ -202,7 +205,13 @@ class Matcher:
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn = sinkhorn
         if method == "network":
-            self.model, self.cfg = load_model(model, self.device)
+            # model None or "auto": every installed shipped model, one chosen per pair (model_choice)
+            names = (installed_models() or ["faust"]) if model in (None, AUTO) else [model]
+            loaded = {name: load_model(name, self.device) for name in names}
+            self.models = {name: m for name, (m, _) in loaded.items()}
+            self.model, self.cfg = loaded[names[0]]
+            if len({int(cfg["k"]) for _, cfg in loaded.values()}) > 1:
+                raise FmatchError("the shipped models use different numbers of eigenfunctions; choose one with --model")
             self.k = int(self.cfg["k"]) if k is None else k
             self.tta = DEFAULT_TTA if tta is None else tta
         elif method == "zoomout":
@@ -215,7 +224,10 @@ class Matcher:
         mesh, shape, _ = load_shape(path, self.k, self.cache_dir)
         return mesh, ShapeOps.from_shape(shape, self.device), mesh_area(mesh, shape.scale)
 
-    def match(self, path_a, path_b, both: bool = False, partial: bool | None = None) -> MatchResult:
+    def match(self, path_a, path_b, both: bool = False, partial: bool | None = None,
+              coverage: bool | None = None) -> MatchResult:
+        """p2p_ab (and p2p_ba with `both`). coverage: also find the region of B that A covers
+        (coverage.coverage_mask) [default: for a partial A]."""
         t = {"start": time.perf_counter()}
         mesh_a, ops_a, area_a = self._shape(path_a)
         mesh_b, ops_b, area_b = self._shape(path_b)
@@ -230,8 +242,13 @@ class Matcher:
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
-                                                scope=self.tta_scope)
+            name, losses = next(iter(self.models)), None
+            if len(self.models) > 1:
+                name, losses = choose_model(self.models, ops_a, ops_b, diag_a)
+                info["model_losses"] = losses
+            info["model"] = name
+            model, (F_a, F_b) = test_time_adapt(self.models[name], ops_a, ops_b, self.tta, self.sample,
+                                                partial_a=diag_a, scope=self.tta_scope)
             t["network"] = time.perf_counter()
             with torch.no_grad():
                 # one way for a partial A (no orthogonal map to average with) and for shapes over
@@ -249,6 +266,12 @@ class Matcher:
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
                           C_ba=C_ba.cpu().numpy(), info=info)
+        if partial if coverage is None else coverage:  # by default for a partial A
+            mask_b = coverage_mask(p2p_ab.cpu().numpy(), mesh_b.vertices, mesh_b.faces,
+                                   area_fraction=area_ratio if partial else None)
+            res.coverage_b = mask_b[mesh_b.to_cleaned]
+            info["coverage"] = dict(coverage_summary(mask_b, mesh_b.vertices, mesh_b.faces),
+                                    vertices=int(res.coverage_b.sum()))  # of B's original vertices
         # network: TTA steps and the features; map: point-map extraction and refinement
         res.seconds = dict(preprocess=t["preprocess"] - t["start"], network=t["network"] - t["preprocess"],
                            map=t["map"] - t["network"], total=time.perf_counter() - t["start"])
