@@ -4,8 +4,9 @@ Each model computes its features and both functional maps on the pair as it is (
 adaptation), and is scored by the training loss (bijectivity, orthogonality, coupling,
 contrastive; the partial-shape form for a partial A) on one fixed vertex sample, the same
 for every model. A model's loss is low on shapes like those it was trained on: on validation
-pairs of training shapes (bench/model_choice.py) the FAUST model scores 59-110 on humans
-against the SMAL model's 450-600, and 800-1420 on animals against the SMAL model's 430-600.
+pairs of training shapes (bench/model_choice.py) the FAUST model scores 56-139 on people
+against the SMAL model's 434-670, and 760-1191 on animals against the SMAL model's 249-587
+(docs/model-choice.md).
 """
 from __future__ import annotations
 
