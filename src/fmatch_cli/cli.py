@@ -147,16 +147,23 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
 @click.option("--val-pairs", type=click.Path(dir_okay=False), default=None,
               help="'A B' shape names with ground truth in DATA/corres/*.vts: report their error while training and keep the best checkpoint as OUT.best.pt.")
 @click.option("--val-every", default=500, show_default=True, type=click.IntRange(1), help="Steps between validations.")
+@click.option("--nproc", default=1, show_default=True, type=click.IntRange(1, 256),
+              help="Training processes on this machine (one core or GPU each); every step trains on one "
+                   "pair per process and averages their gradients. Under torchrun, leave it at 1.")
 @common_options
 def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
-          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, cache_dir, device, quiet):
+          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
 
     import torch
 
-    from .train import Trainer, TrainConfig, Validator, select_device, training_files, validation_pairs
+    from .distributed import TrainJob, is_main_process
+    from .distributed import train as run_training
+    from .train import TrainConfig, training_files, validation_pairs
 
+    if not is_main_process():  # torchrun ranks other than 0 print nothing
+        quiet = _state["quiet"] = True
     torch.set_num_threads(1)
     from .io_maps import check_writable
 
@@ -188,18 +195,16 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
             if not con.is_terminal and not quiet and (step % 50 == 0 or step == steps):
                 click.echo(f"step {step}/{steps} {info}", err=True)  # a log line where no live bar shows
 
-        dev = select_device(device)
-        validator = None
+        vals = []
         if val_pairs:
             root = data if os.path.isdir(os.path.join(data, "corres")) else os.path.dirname(data.rstrip("/"))
-            validator = Validator(validation_pairs(root, val_pairs), k, cache_dir, dev)
-        trainer = Trainer(files, cfg, out, cache_dir=cache_dir, device=dev, resume=resume,
-                          on_step=on_step, log=con.print, validator=validator, val_every=val_every,
-                          init=init)
-        bar.update(task, completed=trainer.step)
-        stats = trainer.run()
-    learned = trainer.model.learned()
-    con.print(f"saved {out} at step {trainer.step}: lambda {learned['lambda_']:.2f}, gamma {learned['gamma']:.3f}"
+            vals = validation_pairs(root, val_pairs)
+        job = TrainJob(files, cfg, out, cache_dir=cache_dir, device=device, resume=resume, init=init,
+                       val_pairs=vals, val_every=val_every)
+        res = run_training(job, nproc, on_step=on_step, log=con.print,
+                           on_start=lambda step: bar.update(task, completed=step))
+    learned, stats = res["learned"], res["stats"]
+    con.print(f"saved {out} at step {res['step']}: lambda {learned['lambda_']:.2f}, gamma {learned['gamma']:.3f}"
               + (f", last loss {stats['loss']:.3f}" if stats else ""))
 
 

@@ -30,6 +30,12 @@ class CheckpointError(FmatchError):
     exit_code = EXIT_BAD_CHECKPOINT
 
 
+class TrainingFailed(FmatchError):
+    """A process of a multi-process training run died or failed."""
+
+    exit_code = 1
+
+
 @contextlib.contextmanager
 def reading(path, kind: str = "file"):
     """Turn the OSError of opening or reading ``path`` into a one-line InputError."""

@@ -105,6 +105,10 @@ class Validator:
             self.items.append((ops[a], ops[b], read_vertex_list(ga), read_vertex_list(gb), geo[b]))
 
     def __call__(self, model) -> float:
+        return float(np.mean(self.errors(model)))
+
+    def errors(self, model) -> list[float]:
+        """Each pair's mean geodesic error x100, in the order of the pairs."""
         from .evaluate import geodesic_errors
         from .maps import to_original
         from .match import network_p2p
@@ -115,9 +119,9 @@ class Validator:
             for (ma, oa), (mb, ob), ga, gb, geo in self.items:
                 p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces, faces_a=ma.faces)[0]
                 p2p = to_original(p2p.cpu().numpy(), ma, mb)
-                errs.append(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100)
+                errs.append(float(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100))
         model.train()
-        return float(np.mean(errs))
+        return errs
 
 
 def validation_pairs(data: str, pairs_file: str) -> list:
@@ -148,10 +152,11 @@ class Trainer:
         self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
-        self.rng = np.random.default_rng(cfg.seed)
-        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)  # the pair stream
+        self.gen = torch.Generator().manual_seed(cfg.seed)  # the vertex samples
         self.step = 0
         self.elapsed = 0.0
+        self.stop = []  # signals received; the run ends after the current step
         if resume and os.path.exists(out):
             self._resume()
         elif init:
@@ -180,8 +185,7 @@ class Trainer:
             self.opt.load_state_dict(st["optimizer"])
             self.sched.load_state_dict(st["scheduler"])
             self.rng.bit_generator.state = json.loads(st["numpy_rng"])
-            self.gen.set_state(st["torch_gen"])
-            torch.set_rng_state(st["torch_rng"])
+            self._set_rank_state(st)
             self.step = int(st["step"])
             self.elapsed = float(st["elapsed"])
             # earlier validations: a resumed run keeps OUT.best.pt unless it really improves
@@ -199,22 +203,52 @@ class Trainer:
         root, ext = os.path.splitext(self.out)
         return f"{root}.best{ext or '.pt'}"
 
+    def _rank_state(self) -> dict:
+        """This process's random state besides the pair stream (vertex samples, augmentation)."""
+        st = dict(torch_gen=self.gen.get_state(), torch_rng=torch.get_rng_state())
+        if self.device.type == "cuda":
+            st["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+        return st
+
+    def _set_rank_state(self, st: dict):
+        self.gen.set_state(st["torch_gen"])
+        torch.set_rng_state(st["torch_rng"])
+        if self.device.type == "cuda" and "cuda_rng" in st:
+            torch.cuda.set_rng_state(st["cuda_rng"], self.device)
+
+    def _train_state(self) -> dict:
+        return dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
+                    numpy_rng=json.dumps(self.rng.bit_generator.state), step=self.step,
+                    elapsed=self.elapsed, **self._rank_state())
+
     def save(self, path: str | None = None):
-        state = dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
-                     numpy_rng=json.dumps(self.rng.bit_generator.state), torch_gen=self.gen.get_state(),
-                     torch_rng=torch.get_rng_state(), step=self.step, elapsed=self.elapsed)
+        self._write(path, self._train_state())
+
+    def _write(self, path: str | None, state: dict):
         extra = dict(train=dict(steps=self.step, target_steps=self.cfg.steps, shapes=len(self.names),
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed,
                                 wall_seconds=round(self.elapsed, 1), validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
-    def train_step(self) -> dict:
+    def _pair(self) -> tuple[int, int]:
+        """The next pair of training shapes from the pair stream."""
         i, j = self.rng.choice(len(self.ops), size=2, replace=False)
+        return int(i), int(j)
+
+    def _loss(self, ops_x, ops_y, augment):
+        return pair_step_loss(self.model, ops_x, ops_y, self.cfg.sample, self.gen, self.cfg.weights,
+                              augment=augment)
+
+    def _control(self, save_due: bool) -> tuple[bool, bool]:
+        """(stop, save now) after a step; one process decides alone."""
+        return bool(self.stop), save_due
+
+    def train_step(self) -> dict:
+        i, j = self._pair()
         self.model.train()
         augment = self.cfg.augment and self.cfg.input_type == "xyz"
-        loss, terms = pair_step_loss(self.model, self.ops[i], self.ops[j], self.cfg.sample, self.gen,
-                                     self.cfg.weights, augment=augment)
+        loss, terms = self._loss(self.ops[i], self.ops[j], augment)
         if not torch.isfinite(loss):
             raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {self.names[j]})")
         self.opt.zero_grad(set_to_none=True)
@@ -232,11 +266,11 @@ class Trainer:
         KeyboardInterrupt, so the last checkpoint is always a consistent state."""
         import signal
 
-        stop = []
-        handler = lambda signum, frame: stop.append(signum)
+        handler = lambda signum, frame: self.stop.append(signum)
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
         last_save = time.perf_counter()
         stats = {}
+        stop = False
         try:
             while self.step < self.cfg.steps and not stop:
                 t0 = time.perf_counter()  # a SIGINT lands in `stop`: the step always completes
@@ -250,7 +284,8 @@ class Trainer:
                         self.save(self.best_path)
                 if self.on_step:
                     self.on_step(self.step, stats)
-                if time.perf_counter() - last_save > self.cfg.checkpoint_every:
+                stop, save_now = self._control(time.perf_counter() - last_save > self.cfg.checkpoint_every)
+                if save_now:
                     self.save()
                     last_save = time.perf_counter()
             self.save()

@@ -1,0 +1,161 @@
+"""Data-parallel training (fmatch train --nproc N): the same weights as one process that averages
+the same pairs' gradients, resume across a change of N, Ctrl-C and a dead rank end the run."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+from fmatch_cli.checkpoint import read_checkpoint
+from fmatch_cli.distributed import TrainJob, run_single, train_spawned
+from fmatch_cli.nn.diffusion_net import ShapeOps
+from fmatch_cli.nn.model import FMatchModel
+from fmatch_cli.preprocess import load_shape
+from fmatch_cli.train import TrainConfig, _lr_lambda, pair_step_loss
+
+from test_train import SMALL, write_spheres
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cfg(steps, **kw):
+    # sample > 642 vertices: every vertex, so the losses draw nothing at random; a constant
+    # learning rate, so runs of different lengths share one schedule
+    return TrainConfig(steps=steps, k=30, sample=700, lr_min=1e-3, model=SMALL, checkpoint_every=1e9, **kw)
+
+
+@pytest.fixture(scope="module")
+def spheres(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("spheres")
+    return write_spheres(str(folder)), str(folder / "cache")
+
+
+def reference_weights(files, cache, config, pairs_per_step):
+    """One process, plain autograd: step t averages the losses (so the gradients) of
+    pairs_per_step[t] pairs taken in turn from the seeded pair stream."""
+    ops = [ShapeOps.from_shape(load_shape(f, config.k, cache)[1]) for f in files]
+    torch.manual_seed(config.seed)
+    model = FMatchModel(input_type=config.input_type, **config.model)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config))
+    rng = np.random.default_rng(config.seed)
+    for n in pairs_per_step:
+        pairs = [rng.choice(len(ops), size=2, replace=False) for _ in range(n)]
+        loss = sum(pair_step_loss(model, ops[i], ops[j], config.sample, None, config.weights)[0]
+                   for i, j in pairs) / n
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return model.state_dict()
+
+
+def max_difference(a, b):
+    """Largest weight difference, leaving out the diagonal of each A_im: its gradient is exactly
+    0 (gx * -A_im gy + gy * A_im gx cancels per channel), so what Adam steps there is rounding
+    noise scaled to the learning rate, in one process as in two."""
+    out = 0.0
+    for name in a:
+        d = (a[name] - b[name]).abs()
+        if name.endswith("A_im.weight"):
+            d = d - torch.diag(torch.diag(d))
+        out = max(out, float(d.max()))
+    return out
+
+
+def test_two_processes_average_the_gradients_and_resume_across_a_change_of_n(spheres, tmp_path):
+    files, cache = spheres
+    out = str(tmp_path / "ddp.pt")
+    quiet = lambda *a: None
+    # 2 steps in one process, then 2 steps with 2 processes (resumed), then 2 in one process again
+    run_single(TrainJob(files, cfg(2), out, cache_dir=cache), log=quiet)
+    steps = []
+    res = train_spawned(TrainJob(files, cfg(4), out, cache_dir=cache, resume=True), 2,
+                        on_step=lambda step, stats: steps.append(step), log=quiet)
+    assert res["step"] == 4 and steps == [3, 4]  # rank 0 reports each step once
+    st = read_checkpoint(out)["train_state"]
+    assert st["world_size"] == 2 and len(st["rank_states"]) == 1  # rank 1's random state is kept
+    ref = reference_weights(files, cache, cfg(6), [1, 1, 2, 2])
+    ref_model = FMatchModel(**cfg(6).model)
+    ref_model.load_state_dict(ref)
+    assert res["learned"] == pytest.approx(ref_model.learned(), abs=1e-6)
+    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
+    res = run_single(TrainJob(files, cfg(6), out, cache_dir=cache, resume=True), log=quiet)
+    assert res["step"] == 6
+    assert max_difference(read_checkpoint(out)["model"], reference_weights(files, cache, cfg(6), [1, 1, 2, 2, 1, 1])) < 1e-6
+
+
+def _rank_pids(parent: int) -> list[int]:
+    """The spawned training processes of `parent` (not multiprocessing's resource tracker)."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{d}/cmdline", "rb") as fh:
+                cmd = fh.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and b"spawn_main" in cmd:
+            pids.append(int(d))
+    return sorted(pids)
+
+
+def _start_training(files, cache, out):
+    """`fmatch train --nproc 2` on the spheres, saving after every step, as a child process;
+    returns it once the first checkpoint is written."""
+    env = dict(os.environ, PYTHONPATH=os.path.join(REPO, "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "fmatch_cli", "train", "--data", os.path.dirname(files[0]),
+                             "--steps", "100000", "--k", "30", "--sample", "300", "--checkpoint-every", "0",
+                             "--out", out, "--nproc", "2", "--cache-dir", cache, "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 120
+    while not os.path.exists(out):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("training did not start: " + proc.communicate()[1])
+        time.sleep(0.2)
+    return proc
+
+
+def test_ctrl_c_stops_every_rank_with_a_checkpoint_and_a_dead_rank_ends_the_run(spheres, tmp_path):
+    files, cache = spheres
+    out = str(tmp_path / "stop.pt")
+    proc = _start_training(files, cache, out)
+    ranks = _rank_pids(proc.pid)
+    assert len(ranks) == 2
+    proc.send_signal(signal.SIGINT)  # as Ctrl-C, to the parent alone
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "fmatch: interrupted"
+    st = read_checkpoint(out)["train_state"]
+    assert st["step"] >= 1 and st["world_size"] == 2
+    assert not any(os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().split()[2] != "Z"
+                   for p in ranks)
+
+    out = str(tmp_path / "dead.pt")
+    proc = _start_training(files, cache, out)
+    ranks = _rank_pids(proc.pid)
+    assert len(ranks) == 2
+    os.kill(ranks[-1], signal.SIGKILL)
+    t0 = time.monotonic()
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the run went on after a rank died")
+    assert time.monotonic() - t0 < 60
+    assert proc.returncode not in (0, 130), err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "training process" in lines[0] and "SIGKILL" in lines[0], err
+    assert "the last checkpoint" in lines[0]
+    read_checkpoint(out)  # still a valid checkpoint
