@@ -69,26 +69,37 @@ def max_difference(a, b):
     return out
 
 
-def test_two_processes_average_the_gradients_and_resume_across_a_change_of_n(spheres, tmp_path):
+def test_two_processes_average_the_gradients_stop_on_ctrl_c_and_resume_with_another_n(spheres, tmp_path):
     files, cache = spheres
     out = str(tmp_path / "ddp.pt")
     quiet = lambda *a: None
-    # 2 steps in one process, then 2 steps with 2 processes (resumed), then 2 in one process again
+    # 2 steps in one process; resumed with 2 processes until a Ctrl-C; 2 more steps in one process
     run_single(TrainJob(files, cfg(2), out, cache_dir=cache), log=quiet)
-    steps = []
-    res = train_spawned(TrainJob(files, cfg(4), out, cache_dir=cache, resume=True), 2,
-                        on_step=lambda step, stats: steps.append(step), log=quiet)
-    assert res["step"] == 4 and steps == [3, 4]  # rank 0 reports each step once
+    steps, ranks = [], []
+
+    def interrupt(step, stats):  # one real SIGINT to the parent alone, as from Ctrl-C
+        steps.append(step)
+        if not ranks:
+            ranks.extend(_rank_pids(os.getpid()))
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        train_spawned(TrainJob(files, cfg(10 ** 5), out, cache_dir=cache, resume=True), 2,
+                      on_step=interrupt, log=quiet)
+    assert len(ranks) == 2 and not any(os.path.exists(f"/proc/{p}") for p in ranks)  # all ranks ended
     st = read_checkpoint(out)["train_state"]
     assert st["world_size"] == 2 and len(st["rank_states"]) == 1  # rank 1's random state is kept
-    ref = reference_weights(files, cache, cfg(6), [1, 1, 2, 2])
+    assert st["step"] == steps[-1] >= 3 and steps == list(range(3, st["step"] + 1))  # each step once
+    n2 = st["step"] - 2
+    ref = reference_weights(files, cache, cfg(6), [1, 1] + [2] * n2)
+    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
+    res = run_single(TrainJob(files, cfg(st["step"] + 2), out, cache_dir=cache, resume=True), log=quiet)
+    assert res["step"] == st["step"] + 2
+    ref = reference_weights(files, cache, cfg(6), [1, 1] + [2] * n2 + [1, 1])
+    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
     ref_model = FMatchModel(**cfg(6).model)
     ref_model.load_state_dict(ref)
     assert res["learned"] == pytest.approx(ref_model.learned(), abs=1e-6)
-    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
-    res = run_single(TrainJob(files, cfg(6), out, cache_dir=cache, resume=True), log=quiet)
-    assert res["step"] == 6
-    assert max_difference(read_checkpoint(out)["model"], reference_weights(files, cache, cfg(6), [1, 1, 2, 2, 1, 1])) < 1e-6
 
 
 def _rank_pids(parent: int) -> list[int]:
@@ -109,9 +120,9 @@ def _rank_pids(parent: int) -> list[int]:
     return sorted(pids)
 
 
-def _start_training(files, cache, out):
-    """`fmatch train --nproc 2` on the spheres, saving after every step, as a child process;
-    returns it once the first checkpoint is written."""
+def test_a_dead_rank_ends_the_run_with_one_error_line(spheres, tmp_path):
+    files, cache = spheres
+    out = str(tmp_path / "dead.pt")
     env = dict(os.environ, PYTHONPATH=os.path.join(REPO, "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-m", "fmatch_cli", "train", "--data", os.path.dirname(files[0]),
@@ -119,43 +130,21 @@ def _start_training(files, cache, out):
                              "--out", out, "--nproc", "2", "--cache-dir", cache, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 120
-    while not os.path.exists(out):
+    while not os.path.exists(out):  # the first checkpoint: the ranks are training
         if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
             pytest.fail("training did not start: " + proc.communicate()[1])
         time.sleep(0.2)
-    return proc
-
-
-def test_ctrl_c_stops_every_rank_with_a_checkpoint_and_a_dead_rank_ends_the_run(spheres, tmp_path):
-    files, cache = spheres
-    out = str(tmp_path / "stop.pt")
-    proc = _start_training(files, cache, out)
-    ranks = _rank_pids(proc.pid)
-    assert len(ranks) == 2
-    proc.send_signal(signal.SIGINT)  # as Ctrl-C, to the parent alone
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1] == "fmatch: interrupted"
-    st = read_checkpoint(out)["train_state"]
-    assert st["step"] >= 1 and st["world_size"] == 2
-    assert not any(os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().split()[2] != "Z"
-                   for p in ranks)
-
-    out = str(tmp_path / "dead.pt")
-    proc = _start_training(files, cache, out)
     ranks = _rank_pids(proc.pid)
     assert len(ranks) == 2
     os.kill(ranks[-1], signal.SIGKILL)
-    t0 = time.monotonic()
     try:
         _, err = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
         proc.kill()
-        pytest.fail("the run went on after a rank died")
-    assert time.monotonic() - t0 < 60
+        pytest.fail("the run went on for a minute after a rank died")
     assert proc.returncode not in (0, 130), err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "training process" in lines[0] and "SIGKILL" in lines[0], err
     assert "the last checkpoint" in lines[0]
-    read_checkpoint(out)  # still a valid checkpoint
+    assert read_checkpoint(out)["train_state"]["world_size"] == 2  # still a valid checkpoint

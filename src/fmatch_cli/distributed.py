@@ -336,20 +336,22 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+    if interrupted:  # a second Ctrl-C kills the ranks: still an interruption
+        raise KeyboardInterrupt
     if failure is not None:
         user = [e for e in errors if e[0] == "error"]
         if user:  # a rank stopped on bad input (e.g. a non-finite loss): its message and exit code
             err = FmatchError(user[0][2])
             err.exit_code = user[0][3]
             raise err
-        if getattr(failure, "signal_name", None) and not interrupted:
+        if getattr(failure, "signal_name", None):
             why = f"was killed by {failure.signal_name}"
         else:
             crash = [e for e in errors if e[0] == "crash" and e[1] == failure.error_index]
             why = f"failed ({crash[0][2]})" if crash else f"ended with exit code {getattr(failure, 'exit_code', '?')}"
         raise TrainingFailed(f"training process {failure.error_index} of {nproc} {why}; {_last_step(job.out)}")
-    if interrupted or 0 not in results:
-        raise KeyboardInterrupt
+    if 0 not in results:
+        raise KeyboardInterrupt  # the ranks stopped on a signal of their own
     return results[0]
 
 
