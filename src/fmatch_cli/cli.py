@@ -150,9 +150,12 @@ def preprocess(paths, k, jobs, cache_dir, device, quiet):
 @click.option("--nproc", default=1, show_default=True, type=click.IntRange(1, 256),
               help="Training processes on this machine (one core or GPU each); every step trains on one "
                    "pair per process and averages their gradients. Under torchrun, leave it at 1.")
+@click.option("--bf16", is_flag=True,
+              help="Run the network's linear layers in bfloat16 autocast (CPUs with AVX-512-bf16 or AMX, "
+                   "CUDA devices with bf16); see docs/training.md.")
 @common_options
 def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
-          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, cache_dir, device, quiet):
+          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
 
@@ -160,19 +163,21 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 
     from .distributed import TrainJob, is_main_process
     from .distributed import train as run_training
-    from .train import TrainConfig, training_files, validation_pairs
+    from .train import TrainConfig, bf16_supported, select_device, training_files, validation_pairs
 
     if not is_main_process():  # torchrun ranks other than 0 print nothing
         quiet = _state["quiet"] = True
     torch.set_num_threads(1)
     from .io_maps import check_writable
 
+    if bf16 and not bf16_supported(select_device(device)):
+        raise click.UsageError("--bf16: this device has no bfloat16 support (a CPU needs AVX-512-bf16 or AMX)")
     check_writable(out)  # before the training, not after it
     files = training_files(data, split)
     cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
-                      checkpoint_every=checkpoint_every)
+                      checkpoint_every=checkpoint_every, bf16=bf16)
     con = _console()
     con.print(f"training on {len(files)} shapes, {steps} steps -> {out}")
     with progress(quiet) as bar:

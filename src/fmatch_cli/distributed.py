@@ -88,12 +88,13 @@ def rank_device(device: str, local_rank: int, world: int) -> torch.device:
 class PairLoss(nn.Module):
     """The model's loss on one pair as a forward(), so DistributedDataParallel can wrap it."""
 
-    def __init__(self, model, sample: int, weights: dict):
+    def __init__(self, model, sample: int, weights: dict, bf16: bool = False):
         super().__init__()
-        self.model, self.sample, self.weights = model, sample, weights
+        self.model, self.sample, self.weights, self.bf16 = model, sample, weights, bf16
 
     def forward(self, ops_x, ops_y, generator, augment: bool):
-        return pair_step_loss(self.model, ops_x, ops_y, self.sample, generator, self.weights, augment=augment)
+        return pair_step_loss(self.model, ops_x, ops_y, self.sample, generator, self.weights, augment=augment,
+                              bf16=self.bf16)
 
 
 def _seed(*words: int) -> int:
@@ -110,7 +111,7 @@ class DistTrainer(Trainer):
         super().__init__(files, cfg, out, **kw)
         if rank > 0 and not self._resumed_rank:
             self._fresh_rank_streams(cfg.seed, rank)
-        self.ddp = nn.parallel.DistributedDataParallel(PairLoss(self.model, cfg.sample, cfg.weights))
+        self.ddp = nn.parallel.DistributedDataParallel(PairLoss(self.model, cfg.sample, cfg.weights, cfg.bf16))
 
     _resumed_rank = False
 

@@ -30,6 +30,7 @@ class TrainConfig:
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     checkpoint_every: float = 300.0
     augment: bool = True
+    bf16: bool = False  # the network's linear layers in bfloat16 autocast (see bf16_supported)
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
 
 
@@ -60,11 +61,23 @@ def training_files(data: str, split: str | None = None) -> list[str]:
     return files
 
 
+def bf16_supported(device: torch.device) -> bool:
+    """Whether bfloat16 autocast has fast kernels here: a CUDA device that supports it, or a
+    CPU with AVX-512-bf16 or AMX."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample: int, generator,
-                   weights=None, augment=False, partial_y=None):
-    """Features, both functional maps and the sampled unsupervised loss of one pair."""
-    F_x = model.features(ops_x, augment=augment)
-    F_y = model.features(ops_y, augment=augment)
+                   weights=None, augment=False, partial_y=None, bf16: bool = False):
+    """Features, both functional maps and the sampled unsupervised loss of one pair.
+    bf16: the network under bfloat16 autocast (its spectral and sparse parts stay float32);
+    the solver and the losses always run in float32."""
+    with torch.autocast(ops_x.mass.device.type, dtype=torch.bfloat16, enabled=bf16):
+        F_x = model.features(ops_x, augment=augment)
+        F_y = model.features(ops_y, augment=augment)
+    F_x, F_y = F_x.float(), F_y.float()
     C_xy, C_yx = model.fmaps(F_x, F_y, ops_x, ops_y)
     smp_x = sample_shape(ops_x, sample, generator)
     smp_y = sample_shape(ops_y, sample, generator)
@@ -227,7 +240,7 @@ class Trainer:
     def _write(self, path: str | None, state: dict):
         extra = dict(train=dict(steps=self.step, target_steps=self.cfg.steps, shapes=len(self.names),
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
-                                weights=self.cfg.weights, seed=self.cfg.seed,
+                                weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
                                 wall_seconds=round(self.elapsed, 1), validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
@@ -238,7 +251,7 @@ class Trainer:
 
     def _loss(self, ops_x, ops_y, augment):
         return pair_step_loss(self.model, ops_x, ops_y, self.cfg.sample, self.gen, self.cfg.weights,
-                              augment=augment)
+                              augment=augment, bf16=self.cfg.bf16)
 
     def _control(self, save_due: bool) -> tuple[bool, bool]:
         """(stop, save now) after a step; one process decides alone."""

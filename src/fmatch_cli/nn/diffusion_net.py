@@ -5,6 +5,7 @@ Operators come from one `SpectralShape` through `ShapeOps` (torch tensors).
 """
 from __future__ import annotations
 
+import contextlib
 import warnings
 from dataclasses import dataclass
 
@@ -70,6 +71,12 @@ class ShapeOps:
                    wks=t(s.wks), xyz=t(s.vertices), stiffness=sparse_to_torch(s.stiffness, device))
 
 
+def float32_region(x: torch.Tensor):
+    """A block where autocast (training with --bf16) is off; nothing when it is not on."""
+    dev = x.device.type
+    return torch.autocast(dev, enabled=False) if torch.is_autocast_enabled(dev) else contextlib.nullcontext()
+
+
 class LearnedTimeDiffusion(nn.Module):
     """Per-channel heat diffusion in the spectral basis: x -> Phi exp(-Lambda t) Phi^T M x."""
 
@@ -114,9 +121,11 @@ class DiffusionNetBlock(nn.Module):
             evecs, evecs_trans = ops.evecs_diff, ops.evecs_trans_diff
         else:
             evecs, evecs_trans = ops.evecs[:, :k_eig], ops.evecs_trans[:k_eig]
-        x_diff = self.diffusion(x, ops.evals[:k_eig], evecs, evecs_trans)
-        gx = ops.grad_x @ x_diff
-        gy = ops.grad_y @ x_diff
+        with float32_region(x):  # spectral diffusion and sparse gradients: float32 under autocast
+            x = x.float()
+            x_diff = self.diffusion(x, ops.evals[:k_eig], evecs, evecs_trans)
+            gx = ops.grad_x @ x_diff
+            gy = ops.grad_y @ x_diff
         x_grad = self.gradient_features(gx, gy)
         return x + self.mlp(torch.cat([x, x_diff, x_grad], dim=1))
 
