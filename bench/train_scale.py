@@ -2,7 +2,7 @@
 
     python bench/train_scale.py [--nproc 2] [--device cpu|cuda] [--steps 30] [--data DIR]
 
-Both runs train the default model (k=200, sample 1000) from the same seed on the same shapes
+Both runs train the default model (k=200, sample 800) from the same seed on the same shapes
 (FAUST_r tr_reg_000-009 from --data / FMATCH_DATA, else the three CC0 example humans), through
 the code `fmatch train` runs: one process as `fmatch train`, N as `fmatch train --nproc N`.
 Pairs per second are counted from rank 0's step reports after --warmup steps, so process
@@ -97,7 +97,7 @@ def main():
     rates, cpu = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for n in (1, args.nproc):
-            cfg = TrainConfig(steps=args.steps, checkpoint_every=1e9)
+            cfg = TrainConfig(steps=args.steps, sample=800, checkpoint_every=1e9)  # the shipped recipe
             job = TrainJob(files, cfg, os.path.join(tmp, f"n{n}.pt"), cache_dir=cache, device=args.device)
             rates[n], cpu[n] = throughput(job, n, args.warmup)
             print(f"{n} process(es): {rates[n]:.3f} pairs/s, {cpu[n]:.2f} CPU s per pair", flush=True)
