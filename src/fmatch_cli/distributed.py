@@ -23,6 +23,7 @@ from __future__ import annotations
 import datetime
 import logging
 import os
+import re
 import signal
 import tempfile
 import time
@@ -212,8 +213,22 @@ def run_rank(job: TrainJob, rank: int, world: int, local_rank: int, init_method:
         stats = trainer.run()
         trainer.check_identical()
         return result(trainer, stats)
+    except RuntimeError as exc:
+        if not _lost_peer(exc):
+            raise
+        why = re.sub(r"^\[[^\]]*\]\s*", "", _one_line(exc)).split(". ")[0][:120]  # gloo starts with [file:line]
+        raise TrainingFailed(f"training process {rank} of {world} lost the others ({why}); "
+                             f"{_last_step(job.out)}") from None
     finally:
         dist.destroy_process_group()
+
+
+def _lost_peer(exc: RuntimeError) -> bool:
+    """A collective failed: a peer closed its connection, or the timeout passed."""
+    import torch.distributed as dist
+
+    msg = str(exc).lower()
+    return isinstance(exc, dist.DistError) or "gloo" in msg or "nccl" in msg or "timed out" in msg
 
 
 def result(trainer: Trainer, stats: dict) -> dict:
@@ -252,6 +267,9 @@ def _spawned_rank(rank: int, world: int, job: TrainJob, init_method: str, queue)
         send("done", rank, res)
     except KeyboardInterrupt:
         send("interrupted", rank)
+    except TrainingFailed as exc:  # lost the others: the parent names the rank that died first
+        send("lost", rank, str(exc))
+        os._exit(exc.exit_code)
     except FmatchError as exc:
         send("error", rank, str(exc), exc.exit_code)
         os._exit(exc.exit_code)
@@ -317,7 +335,7 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
                     log(msg[1])
                 elif kind == "done":
                     results[msg[1]] = msg[2]
-                elif kind in ("error", "crash"):
+                elif kind in ("error", "crash", "lost"):
                     errors.append(msg)
 
         failure = None
@@ -348,8 +366,10 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
         if getattr(failure, "signal_name", None):
             why = f"was killed by {failure.signal_name}"
         else:
-            crash = [e for e in errors if e[0] == "crash" and e[1] == failure.error_index]
-            why = f"failed ({crash[0][2]})" if crash else f"ended with exit code {getattr(failure, 'exit_code', '?')}"
+            own = [e for e in errors if e[1] == failure.error_index]
+            if own and own[0][0] == "lost":  # e.g. a collective timed out: that rank's own message
+                raise TrainingFailed(own[0][2])
+            why = f"failed ({own[0][2]})" if own else f"ended with exit code {getattr(failure, 'exit_code', '?')}"
         raise TrainingFailed(f"training process {failure.error_index} of {nproc} {why}; {_last_step(job.out)}")
     if 0 not in results:
         raise KeyboardInterrupt  # the ranks stopped on a signal of their own
