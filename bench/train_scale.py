@@ -76,6 +76,25 @@ def throughput(job, nproc, warmup):
     return nproc * (s1 - s0) / (t1 - t0), (c2 - c0) / (nproc * (s2 - s0))
 
 
+def _independent(job_warmup):
+    """One plain one-process run (in a worker process): its pairs per second after warm-up."""
+    job, warmup = job_warmup
+    torch.set_num_threads(1)
+    stamps = []
+    run_single(job, on_step=lambda step, stats: stamps.append((step, time.perf_counter())), log=lambda *a: None)
+    (s0, t0), (s1, t1) = stamps[warmup - 1], stamps[-1]
+    return (s1 - s0) / (t1 - t0)
+
+
+def independent_throughput(jobs, warmup):
+    """Pairs per second of len(jobs) unrelated one-process runs side by side, summed: what the
+    machine gives N processes now, without any communication (the control for the ratio)."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(len(jobs)) as pool:
+        return sum(pool.map(_independent, [(j, warmup) for j in jobs]))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nproc", type=int, default=2)
@@ -101,6 +120,11 @@ def main():
             job = TrainJob(files, cfg, os.path.join(tmp, f"n{n}.pt"), cache_dir=cache, device=args.device)
             rates[n], cpu[n] = throughput(job, n, args.warmup)
             print(f"{n} process(es): {rates[n]:.3f} pairs/s, {cpu[n]:.2f} CPU s per pair", flush=True)
+        jobs = [TrainJob(files, TrainConfig(steps=args.steps, sample=800, seed=i, checkpoint_every=1e9),
+                         os.path.join(tmp, f"ind{i}.pt"), cache_dir=cache, device=args.device)
+                for i in range(args.nproc)]
+        control = independent_throughput(jobs, args.warmup)
+        print(f"{args.nproc} independent one-process runs side by side: {control:.3f} pairs/s in all", flush=True)
     load_after = os.getloadavg()
     ratio = rates[args.nproc] / rates[1]
     device = cpu_name() if args.device == "cpu" else torch.cuda.get_device_name(0)
@@ -108,7 +132,8 @@ def main():
                nproc=args.nproc, steps=args.steps, warmup=args.warmup,
                pairs_per_s_1=round(rates[1], 4), pairs_per_s_n=round(rates[args.nproc], 4),
                ratio=round(ratio, 3), cpu_s_per_pair_1=round(cpu[1], 3),
-               cpu_s_per_pair_n=round(cpu[args.nproc], 3), load_before=[round(x, 2) for x in load_before],
+               cpu_s_per_pair_n=round(cpu[args.nproc], 3), independent_pairs_per_s=round(control, 4),
+               independent_ratio=round(control / rates[1], 3), load_before=[round(x, 2) for x in load_before],
                load_after=[round(x, 2) for x in load_after], torch=torch.__version__)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     tmp_out = args.out + ".tmp"
@@ -116,11 +141,11 @@ def main():
         json.dump(row, fh, indent=1)
     os.replace(tmp_out, args.out)
     print("| date | device | shapes | N | pairs/s, 1 process | pairs/s, N processes | ratio | "
-          "CPU s per pair, 1 / N | load (1 min) before / after |")
-    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- |")
+          "CPU s per pair, 1 / N | N independent runs: pairs/s, ratio | load (1 min) before / after |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     print(f"| {row['date']} | {device} ({row['cores']} cores) | {what} | {args.nproc} | {rates[1]:.3f} | "
           f"{rates[args.nproc]:.3f} | {ratio:.2f}x | {cpu[1]:.2f} / {cpu[args.nproc]:.2f} | "
-          f"{load_before[0]:.1f} / {load_after[0]:.1f} |")
+          f"{control:.3f}, {control / rates[1]:.2f}x | {load_before[0]:.1f} / {load_after[0]:.1f} |")
 
 
 if __name__ == "__main__":
