@@ -56,6 +56,17 @@ def dataset_pairs(data, name):
     return out
 
 
+def val_pairs(data, path):
+    """[(path_a, path_b, gt_a, gt_b)] of a pairs file of shape names (bench/val_pairs/*.txt), looked
+    up in FAUST_r or SMAL_r by the file name's first word."""
+    from fmatch_cli.io_maps import read_pairs
+
+    root = os.path.join(data, "SMAL_r" if os.path.basename(path).startswith("smal") else "FAUST_r")
+    names = read_pairs(path)
+    return [(os.path.join(root, "off", a + ".off"), os.path.join(root, "off", b + ".off"),
+             os.path.join(root, "corres", a + ".vts"), os.path.join(root, "corres", b + ".vts")) for a, b in names]
+
+
 def ground_truth(mesh_a, path_b, gt_a, gt_b):
     if gt_b is None:  # .baryc_gt: every vertex of partial A -> the heaviest corner on full B
         face, w = read_baryc_gt(gt_a, mesh_a.n_original)

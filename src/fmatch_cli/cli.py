@@ -49,6 +49,23 @@ def common_options(f):
     return wrapper
 
 
+class TTASteps(click.ParamType):
+    """--tta: 'auto' or a number of steps >= 0."""
+
+    name = "auto|N"
+
+    def convert(self, value, param, ctx):
+        if value == "auto" or (isinstance(value, int) and value >= 0):
+            return value
+        try:
+            steps = int(value)
+        except (TypeError, ValueError):
+            steps = -1
+        if steps < 0:
+            self.fail(f"'{value}': expected 'auto' or a number of steps >= 0", param, ctx)
+        return steps
+
+
 def progress(quiet):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -209,10 +226,12 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
 @click.option("--model", default=None, help="Shipped model name (faust, smal) or a checkpoint file [default: faust].")
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
-@click.option("--tta", default=None, type=click.IntRange(0), help="Test-time adaptation steps [default: 30].")
+@click.option("--tta", default="auto", type=TTASteps(), show_default=True,
+              help="Test-time adaptation: 'auto' adapts while the loss falls, more of the network for shapes "
+                   "far from the model's training (docs/tta.md); N: exactly N steps of --tta-scope (0: none).")
 @click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), default="last", show_default=True,
-              help="Weights TTA adapts: the last block, output layer and solver (head), the output layer "
-                   "and solver (last), or all.")
+              help="Weights a fixed --tta N adapts: the last block, output layer and solver (head), the output "
+                   "layer and solver (last), or all.")
 @click.option("--refine", default=40, show_default=True, type=click.IntRange(0),
               help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
                    "(0: the plain feature nearest neighbours).")

@@ -22,10 +22,11 @@ from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, 
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
-DEFAULT_TTA = 30  # with scope "last": see models/README.md
+DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
 REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
-DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches (32 principal axes)
+DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches
+DEFAULT_FEATURE_AXES = 32  # the features' principal axes joined to the spectral embedding
 
 
 @dataclass
@@ -53,32 +54,108 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
         with torch.no_grad():
             return model, (model.features(ops_a), model.features(ops_b))
     tuned = copy.deepcopy(model).train()
-    net = tuned.net
-    if scope == "last":
-        return _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a)
-    if scope == "head":
-        start = len(net.blocks) - 1
-        with torch.no_grad():
-            hid_a, hid_b = net.trunk(ops_a, start), net.trunk(ops_b, start)
-        params = list(net.blocks[start:].parameters()) + list(net.last.parameters()) + list(tuned.solver.parameters())
-        feats = lambda: (net.head(hid_a, ops_a, start), net.head(hid_b, ops_b, start))
-    elif scope == "all":
-        params = list(tuned.parameters())
-        feats = lambda: (tuned.features(ops_a), tuned.features(ops_b))
-    else:
-        raise FmatchError(f"unknown TTA scope '{scope}' (head, last, all)")
-    opt = Adam(params, lr=lr)
-    gen = torch.Generator().manual_seed(seed)
+    adapter = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, torch.Generator().manual_seed(seed), partial_a)
     for _ in range(steps):
-        F_a, F_b = feats()
-        C_ab, C_ba = tuned.fmaps(F_a, F_b, ops_a, ops_b)
-        # X = B (full), Y = A (possibly partial)
-        loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(ops_b, sample, gen),
-                            sample_shape(ops_a, sample, gen), partial_y=partial_a)
-        _adam_step(opt, loss, params)
-    tuned.eval()
-    with torch.no_grad():
-        return tuned, feats()
+        adapter.step()
+    return tuned.eval(), adapter.features()
+
+
+@dataclass(frozen=True)
+class TTAPolicy:
+    """The adaptive TTA rule (docs/tta.md; thresholds chosen on validation pairs of training shapes).
+
+    The first loss (of the trained weights) says how far the pair is from what the model was
+    trained on. Below far_loss the output layer and solver adapt (scope "last"); above it the
+    last block too (far_scope). Either way adaptation goes on while the loss falls: it stops
+    when the mean loss of the last `window` steps is less than min_drop (relative) below the
+    mean of the `window` steps before (loss_plateau), or at the scope's step budget."""
+
+    window: int = 5
+    min_drop: float = 0.02
+    max_steps: int = 30          # budget with scope "last"
+    far_loss: float = 300.0
+    far_scope: str = "head"
+    far_max_steps: int = 60      # budget with far_scope
+
+
+def loss_plateau(losses, window: int, min_drop: float) -> bool:
+    """Whether a loss sequence has stopped falling: at least 2 * window values, and the mean of
+    the last `window` is less than min_drop * |mean| below the mean of the `window` before."""
+    if window < 1 or len(losses) < 2 * window:
+        return False
+    before = sum(losses[-2 * window:-window]) / window
+    last = sum(losses[-window:]) / window
+    return before - last < min_drop * abs(before)
+
+
+def adaptive_tta(model, ops_a, ops_b, policy: TTAPolicy = TTAPolicy(), sample: int = 1000, lr: float = 1e-3,
+                 seed: int = 0, partial_a=None):
+    """(model, (F_a, F_b), info): test_time_adapt with the adaptive rule of `policy` instead of
+    a fixed number of steps. info: tta_steps, tta_scope, tta_stop ("plateau" or "budget"),
+    tta_loss_first, tta_loss_last (the sampled loss of the first and the last step)."""
+    tuned = copy.deepcopy(model).train()
+    gen = torch.Generator().manual_seed(seed)
+    stage = TTAStage(tuned, ops_a, ops_b, "last", sample, lr, gen, partial_a)
+    losses = [stage.step()]
+    scope, budget = "last", policy.max_steps
+    if losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
+        scope, budget = policy.far_scope, policy.far_max_steps
+        stage = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, gen, partial_a)
+    stop = "budget"
+    while len(losses) < budget:
+        if loss_plateau(losses, policy.window, policy.min_drop):
+            stop = "plateau"
+            break
+        losses.append(stage.step())
+    info = dict(tta_steps=len(losses), tta_scope=scope, tta_stop=stop, tta_loss_first=round(losses[0], 3),
+                tta_loss_last=round(losses[-1], 3))
+    return tuned.eval(), stage.features(), info
+
+
+class TTAStage:
+    """Adam steps of the unsupervised loss on one scope of a model (adapted in place).
+
+    step() takes one step and returns the loss of the weights it started from (the loss the
+    step's gradient came from, on that step's vertex sample); features() -> (F_a, F_b) of the
+    current weights. Scopes as in test_time_adapt; scope "last" is the projected fast path
+    (_LastLayer)."""
+
+    def __init__(self, tuned, ops_a, ops_b, scope: str, sample: int, lr: float, gen, partial_a=None):
+        net = tuned.net
+        self.tuned, self.ops_a, self.ops_b, self.sample, self.gen = tuned, ops_a, ops_b, sample, gen
+        self.partial_a = partial_a
+        if scope == "last":
+            self.last = _LastLayer(tuned, ops_a, ops_b)
+            self.params = list(net.last.parameters()) + list(tuned.solver.parameters())
+        elif scope == "head":
+            start = len(net.blocks) - 1
+            with torch.no_grad():
+                hid_a, hid_b = net.trunk(ops_a, start), net.trunk(ops_b, start)
+            self.params = list(net.blocks[start:].parameters()) + list(net.last.parameters()) + \
+                list(tuned.solver.parameters())
+            self._feats = lambda: (net.head(hid_a, ops_a, start), net.head(hid_b, ops_b, start))
+        elif scope == "all":
+            self.params = list(tuned.parameters())
+            self._feats = lambda: (tuned.features(ops_a), tuned.features(ops_b))
+        else:
+            raise FmatchError(f"unknown TTA scope '{scope}' (head, last, all)")
+        self.scope, self.opt = scope, Adam(self.params, lr=lr)
+
+    def step(self) -> float:
+        if self.scope == "last":
+            loss = self.last.loss(self.sample, self.gen, self.partial_a)
+        else:
+            F_a, F_b = self._feats()
+            C_ab, C_ba = self.tuned.fmaps(F_a, F_b, self.ops_a, self.ops_b)
+            # X = B (full), Y = A (possibly partial)
+            loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(self.ops_b, self.sample, self.gen),
+                                sample_shape(self.ops_a, self.sample, self.gen), partial_y=self.partial_a)
+        _adam_step(self.opt, loss, self.params)
+        return float(loss.detach())
+
+    def features(self):
+        with torch.no_grad():
+            return self.last.features() if self.scope == "last" else self._feats()
 
 
 class Adam:
@@ -115,30 +192,37 @@ def _adam_step(opt, loss, params):
     opt.step()
 
 
-def _adapt_last(tuned, ops_a, ops_b, steps, sample, lr, seed, partial_a):
-    """TTA of the output layer and the solver only. The output layer is linear, F = H W^T + b,
+class _LastLayer:
+    """The loss of the output layer and solver only. The output layer is linear, F = H W^T + b,
     so Phi^+ F = (Phi^+ H) W^T + (Phi^+ 1) b^T comes from (k, width) projections made once, and
-    the loss needs F only on the sampled vertices: a step's cost does not depend on n.
-    Returns (model, (F_a, F_b)) with the adapted features of all vertices."""
-    net = tuned.net
-    with torch.no_grad():
-        hid = [net.trunk(o, len(net.blocks)) for o in (ops_a, ops_b)]          # (n, width) each
-        proj = [(o.evecs_trans @ h, o.evecs_trans.sum(1)) for o, h in zip((ops_a, ops_b), hid)]
-    params = list(net.last.parameters()) + list(tuned.solver.parameters())
-    opt = Adam(params, lr=lr)
-    gen = torch.Generator().manual_seed(seed)
-    W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
-    # pair_loss indexes features by the sample; here they are already the sampled rows
-    local = lambda smp: dataclasses.replace(smp, idx=torch.arange(smp.idx.numel(), device=smp.idx.device))
-    for _ in range(steps):
-        A_a, A_b = (P @ W.T + one[:, None] * bias[None, :] for P, one in proj)  # (k, c)
-        C_ab, C_ba = tuned.fmaps_from_coefs(A_a, A_b, ops_a, ops_b)
-        smp_b, smp_a = sample_shape(ops_b, sample, gen), sample_shape(ops_a, sample, gen)
+    the loss needs F only on the sampled vertices: a step's cost does not depend on n."""
+
+    def __init__(self, tuned, ops_a, ops_b):
+        net = self.net = tuned.net
+        self.tuned, self.ops_a, self.ops_b = tuned, ops_a, ops_b
+        with torch.no_grad():
+            self.hid = [net.trunk(o, len(net.blocks)) for o in (ops_a, ops_b)]          # (n, width) each
+            self.proj = [(o.evecs_trans @ h, o.evecs_trans.sum(1)) for o, h in zip((ops_a, ops_b), self.hid)]
+
+    def loss(self, sample, gen, partial_a):
+        net, hid = self.net, self.hid
+        W, bias = net.last.weight, net.last.bias                                   # (c, width), (c,)
+        A_a, A_b = (P @ W.T + one[:, None] * bias[None, :] for P, one in self.proj)  # (k, c)
+        C_ab, C_ba = self.tuned.fmaps_from_coefs(A_a, A_b, self.ops_a, self.ops_b)
+        smp_b, smp_a = sample_shape(self.ops_b, sample, gen), sample_shape(self.ops_a, sample, gen)
         F_b, F_a = net.last(hid[1][smp_b.idx]), net.last(hid[0][smp_a.idx])   # (s, c): sampled rows only
-        loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, local(smp_b), local(smp_a), partial_y=partial_a)
-        _adam_step(opt, loss, params)
-    with torch.no_grad():
-        return tuned.eval(), (net.last(hid[0]), net.last(hid[1]))
+        loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, _local(smp_b), _local(smp_a), partial_y=partial_a)
+        return loss
+
+    def features(self):
+        """Adapted features (n, c) of all vertices of A and B."""
+        return self.net.last(self.hid[0]), self.net.last(self.hid[1])
+
+
+def _local(smp):
+    """The sample with its rows renumbered 0..s-1 (pair_loss indexes features by the sample;
+    here they are already the sampled rows)."""
+    return dataclasses.replace(smp, idx=torch.arange(smp.idx.numel(), device=smp.idx.device))
 
 
 def _feature_map(F_a, F_b, faces_b, max_targets: int):
@@ -160,31 +244,33 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
 
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
-                bijective: bool = True, faces_a=None, sinkhorn: bool = True):
+                bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
+                axes: int = DEFAULT_FEATURE_AXES):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
-    then refines the map from its first `refine` eigenfunctions to all k (0: no refinement),
-    each of its searches in the spectral embedding joined by the features' 32 principal
-    coordinates times feature_weight (0: plain ZoomOut). bijective: refine A -> B and B -> A
-    together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
+    then refines the map from its first `refine` eigenfunctions to all k, `step` more in each
+    iteration (refine 0: no refinement), each of its searches in the spectral embedding joined
+    by the features' `axes` principal coordinates times feature_weight (0: plain ZoomOut).
+    bijective: refine A -> B and B -> A together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
     else A -> B alone (p2p_ba None); sinkhorn: the both-ways refinement reads its final maps
     from the entropic transport plan (maps.sinkhorn_maps). Chunked, no n x n matrix; on a shape larger than
     max_targets the searches into it start from a random subset and descend over its edges."""
     if not refine:
         p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
         return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
-    emb_a, emb_b = feature_embedding(F_a, F_b, weight=feature_weight) if feature_weight > 0 else (None, None)
+    emb_a, emb_b = (feature_embedding(F_a, F_b, dims=axes, weight=feature_weight) if feature_weight > 0
+                    else (None, None))
     k = ops_a.evecs.shape[1]
     if not bijective:
         p2p_ab, k0 = _feature_map(F_a, F_b, faces_b, max_targets), min(refine, k)
         C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0], ops_b.evecs[:, :k0])
-        p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=REFINE_STEP,
+        p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=step,
                                faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
         return p2p_ab, C_ba, None
     p2p_ab, p2p_ba = _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
     p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
-                                        ops_b.evecs_trans, refine, k, step=REFINE_STEP, faces_a=faces_a,
+                                        ops_b.evecs_trans, refine, k, step=step, faces_a=faces_a,
                                         faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b,
                                         mass_a=ops_a.mass if sinkhorn else None,
                                         mass_b=ops_b.mass if sinkhorn else None)
@@ -194,17 +280,21 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
 class Matcher:
     """Loads a model once and matches many pairs (shared spectral cache)."""
 
-    def __init__(self, model: str | None = None, method: str = "network", tta: int | None = None,
+    def __init__(self, model: str | None = None, method: str = "network", tta: int | str | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
-                 sinkhorn: bool = True):
+                 sinkhorn: bool = True, tta_policy: TTAPolicy | None = None):
+        """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
+        of scope tta_scope [default: DEFAULT_TTA]."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
-        self.sinkhorn = sinkhorn
+        self.sinkhorn, self.tta_policy = sinkhorn, tta_policy or TTAPolicy()
         if method == "network":
             self.model, self.cfg = load_model(model, self.device)
             self.k = int(self.cfg["k"]) if k is None else k
             self.tta = DEFAULT_TTA if tta is None else tta
+            if self.tta != "auto" and not (isinstance(self.tta, int) and self.tta >= 0):
+                raise FmatchError(f"TTA '{tta}': expected 'auto' or a number of steps >= 0")
         elif method == "zoomout":
             self.model, self.cfg, self.k, self.tta = None, {}, k or 200, 0
         else:
@@ -229,8 +319,14 @@ class Matcher:
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample, partial_a=diag_a,
-                                                scope=self.tta_scope)
+            if self.tta == "auto":
+                model, (F_a, F_b), tta_info = adaptive_tta(self.model, ops_a, ops_b, self.tta_policy, self.sample,
+                                                           partial_a=diag_a)
+            else:
+                model, (F_a, F_b) = test_time_adapt(self.model, ops_a, ops_b, self.tta, self.sample,
+                                                    partial_a=diag_a, scope=self.tta_scope)
+                tta_info = dict(tta_steps=self.tta, tta_scope=self.tta_scope if self.tta else None,
+                                tta_stop="fixed")
             t["network"] = time.perf_counter()
             with torch.no_grad():
                 # one way for a partial A (no orthogonal map to average with) and for shapes over
@@ -243,7 +339,7 @@ class Matcher:
                 p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
                 if both and p2p_ba is None:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
-            info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **opts, **model.learned())
+            info.update(tta="auto" if self.tta == "auto" else "fixed", **tta_info, **opts, **model.learned())
             t["map"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),

@@ -1,0 +1,108 @@
+"""TTA on validation pairs of training shapes: the loss of every step and the error at chosen
+steps, per pair, for each scope; the data the adaptive rule's thresholds are chosen from.
+
+    python bench/validate_tta.py [--data DIR] [--groups faust_train:faust,smal_train:faust,smal_train:smal]
+        [--scopes last,head] [--steps 60] [--eval-at 0,5,10,20,30,45,60]
+
+A group is PAIRS:MODEL: bench/val_pairs/PAIRS.txt (its dataset from the name's prefix) matched
+with the shipped MODEL. For each pair and scope the model is adapted for --steps steps from the
+trained weights; at each --eval-at step the map is made with the default refinement and its mean
+geodesic error (x100) recorded. Writes bench/results/tta_validation.json (curves, and a summary of
+the adaptive rule replayed on them) and prints the summary (docs/tta.md quotes it).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import sys
+import time
+import warnings
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, HERE)
+
+from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
+
+from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
+from fmatch_cli.maps import to_original  # noqa: E402
+from fmatch_cli.match import Matcher, TTAStage, network_p2p  # noqa: E402
+from fmatch_cli.mesh import load_mesh  # noqa: E402
+
+
+def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
+    """{'loss': [per step], 'error': {step: error x100}, 'step_seconds': mean}."""
+    import torch
+
+    mesh_a, ops_a = matcher._shape(a)
+    mesh_b, ops_b = matcher._shape(b)
+    gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
+    tuned = copy.deepcopy(matcher.model).train()
+    stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, 1e-3, torch.Generator().manual_seed(0))
+    losses, errors, spent = [], {}, 0.0
+    for t in range(steps + 1):
+        if t in eval_at:
+            with torch.no_grad():
+                F_a, F_b = stage.features()
+                p2p = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces)[0]
+            p2p = to_original(p2p.cpu().numpy(), mesh_a, mesh_b)
+            errors[t] = float(geodesic_errors(None, None, p2p, gta, gtb, geo=geo).mean() * 100)
+        if t < steps:
+            t0 = time.perf_counter()
+            losses.append(stage.step())
+            spent += time.perf_counter() - t0
+    return dict(loss=losses, error=errors, step_seconds=spent / max(steps, 1))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
+    ap.add_argument("--groups", default="faust_train:faust,smal_train:faust,smal_train:smal")
+    ap.add_argument("--scopes", default="last,head")
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--eval-at", default="0,5,10,20,30,45,60")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "tta_validation.json"))
+    args = ap.parse_args()
+    if not os.path.isdir(args.data):
+        sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
+    import torch
+
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    eval_at = {int(x) for x in args.eval_at.split(",")}
+    results = {}
+    if os.path.exists(args.out):
+        with open(args.out) as fh:
+            results = json.load(fh)
+    matchers, geo = {}, {}
+    for scope in args.scopes.split(","):  # every group with the cheap scope first
+        for group in args.groups.split(","):
+            pairs_name, model = group.split(":")
+            if model not in matchers:
+                matchers[model] = Matcher(model, tta=0)
+            pairs = val_pairs(args.data, os.path.join(HERE, "val_pairs", pairs_name + ".txt"))
+            curves = []
+            for n, (a, b, ga, gb) in enumerate(pairs):
+                if b not in geo:
+                    mb = load_mesh(b)
+                    geo[b] = GeodesicDistances(_orig_verts(mb), mb.kept[mb.faces])
+                c = pair_curve(matchers[model], a, b, ga, gb, scope, args.steps, eval_at, geo[b])
+                c["pair"] = [os.path.basename(a), os.path.basename(b)]
+                curves.append(c)
+                errs = " ".join(f"{t}:{e:.2f}" for t, e in sorted(c["error"].items()))
+                print(f"  [{group} {scope}] {n + 1}/{len(pairs)} loss {c['loss'][0]:.1f} -> {c['loss'][-1]:.1f}; "
+                      f"{errs} ({c['step_seconds']:.2f} s/step)", flush=True)
+            results.setdefault(group, {})[scope] = dict(steps=args.steps, curves=curves)
+            for t in sorted(eval_at):
+                print(f"{group} {scope} step {t}: mean error "
+                      f"{statistics.mean(c['error'][t] for c in curves):.2f}", flush=True)
+            os.makedirs(os.path.dirname(args.out), exist_ok=True)
+            with open(args.out + ".tmp", "w") as fh:
+                json.dump(results, fh, indent=1)
+            os.replace(args.out + ".tmp", args.out)
+
+if __name__ == "__main__":
+    main()

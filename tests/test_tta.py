@@ -1,0 +1,121 @@
+"""The adaptive TTA rule: its stopping test on synthetic loss sequences, and the rule on small
+meshes (a shape with itself has nothing to adapt to; two different shapes keep falling)."""
+import copy
+import math
+import os
+import tempfile
+import unittest
+
+import numpy as np
+import torch
+
+torch.set_num_threads(1)
+
+from fmatch_cli.checkpoint import load_model  # noqa: E402
+from fmatch_cli.errors import FmatchError  # noqa: E402
+from fmatch_cli.match import Matcher, TTAPolicy, adaptive_tta, loss_plateau  # noqa: E402
+from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
+from fmatch_cli.preprocess import load_shape  # noqa: E402
+from fmatch_cli.train import Trainer  # noqa: E402
+
+from test_train import small_cfg, write_spheres  # noqa: E402
+
+
+def first_stop(losses, window, min_drop):
+    """Number of losses seen when loss_plateau first says stop (None: never)."""
+    for n in range(1, len(losses) + 1):
+        if loss_plateau(losses[:n], window, min_drop):
+            return n
+    return None
+
+
+class TestLossPlateau(unittest.TestCase):
+    def setUp(self):
+        self.noise = np.random.default_rng(0).normal(size=200)
+
+    def test_flat_noisy_loss_stops_as_soon_as_two_windows_are_seen(self):
+        flat = list(100 + 0.3 * self.noise)
+        self.assertEqual(first_stop(flat, 5, 0.02), 10)
+
+    def test_steadily_falling_loss_never_stops(self):
+        falling = [100 * 0.99 ** t + 0.1 * e for t, e in zip(range(200), self.noise)]  # 1% per step
+        self.assertIsNone(first_stop(falling, 5, 0.02))
+
+    def test_falls_then_flattens_stops_after_the_fall(self):
+        curve = [100 * (0.5 + 0.5 * math.exp(-t / 8)) + 0.1 * e for t, e in zip(range(200), self.noise)]
+        n = first_stop(curve, 5, 0.02)
+        self.assertIsNotNone(n)
+        self.assertGreater(n, 20)  # not while it still falls quickly (about 6% per window at t = 20)
+        self.assertLess(n, 60)     # but once the fall is below 2% per window (t ~ 45)
+
+    def test_needs_two_windows_and_a_positive_window(self):
+        self.assertFalse(loss_plateau([1.0] * 9, 5, 0.02))
+        self.assertFalse(loss_plateau([1.0] * 50, 0, 0.02))
+
+
+class TestAdaptiveTTA(unittest.TestCase):
+    """The rule on a tiny model trained on spheres."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory()
+        cls.files = write_spheres(cls.tmp.name)
+        cls.cache = os.path.join(cls.tmp.name, "cache")
+        cls.model_path = os.path.join(cls.tmp.name, "tiny.pt")
+        Trainer(cls.files, small_cfg(5), cls.model_path, cache_dir=cls.cache, log=lambda *a: None).run()
+        cls.model, cfg = load_model(cls.model_path)
+        cls.ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), cls.cache)[1]) for f in cls.files]
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def adapt(self, i, j, policy):
+        return adaptive_tta(self.model, self.ops[i], self.ops[j], policy, sample=200)
+
+    def test_stops_early_on_a_shape_with_itself_and_goes_on_between_two_shapes(self):
+        policy = TTAPolicy(window=5, min_drop=0.01, max_steps=25, far_loss=math.inf)
+        _, _, same = self.adapt(0, 0, policy)
+        _, _, other = self.adapt(1, 2, policy)
+        self.assertEqual(same["tta_stop"], "plateau")
+        self.assertEqual(same["tta_steps"], 10)  # the first plateau test it can make
+        self.assertEqual(other["tta_stop"], "budget")
+        self.assertEqual(other["tta_steps"], 25)
+        self.assertLess(other["tta_loss_last"], other["tta_loss_first"])
+        self.assertEqual(same["tta_scope"], "last")
+
+    def test_a_high_first_loss_adapts_the_last_block_too(self):
+        near = TTAPolicy(window=5, min_drop=0.01, max_steps=12, far_loss=math.inf, far_max_steps=15)
+        _, _, info = self.adapt(1, 2, near)
+        far = TTAPolicy(window=5, min_drop=0.01, max_steps=12, far_loss=info["tta_loss_first"] - 1,
+                        far_max_steps=15)
+        tuned, _, far_info = self.adapt(1, 2, far)
+        self.assertEqual((info["tta_scope"], info["tta_steps"]), ("last", 12))
+        self.assertEqual((far_info["tta_scope"], far_info["tta_steps"]), ("head", 15))
+        block = dict(self.model.net.blocks[-1].named_parameters())
+        changed = [n for n, p in tuned.net.blocks[-1].named_parameters() if not torch.equal(p, block[n])]
+        self.assertTrue(changed)  # the last block did adapt
+        ref = copy.deepcopy(self.model)
+        with torch.no_grad():
+            ref.features(self.ops[1])  # a forward pass clamps the diffusion times in place
+        first = dict(ref.net.blocks[0].named_parameters())
+        for n, p in tuned.net.blocks[0].named_parameters():  # the first blocks did not adapt
+            self.assertTrue(torch.equal(p, first[n]), n)
+
+    def test_matcher_records_the_rule_and_the_trained_weights_stay(self):
+        m = Matcher(self.model_path, cache_dir=self.cache, sample=200,
+                    tta_policy=TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf))
+        before = {k: v.clone() for k, v in m.model.state_dict().items()}
+        info = m.match(self.files[0], self.files[0]).info
+        self.assertEqual((info["tta"], info["tta_scope"], info["tta_stop"], info["tta_steps"]),
+                         ("auto", "last", "plateau", 6))
+        fixed = Matcher(self.model_path, tta=3, cache_dir=self.cache).match(self.files[0], self.files[1]).info
+        self.assertEqual((fixed["tta"], fixed["tta_steps"], fixed["tta_stop"]), ("fixed", 3, "fixed"))
+        for k, v in m.model.state_dict().items():
+            self.assertTrue(torch.equal(before[k], v), k)
+        with self.assertRaises(FmatchError):
+            Matcher(self.model_path, tta="often")
+
+
+if __name__ == "__main__":
+    unittest.main()
