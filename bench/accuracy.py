@@ -1,6 +1,7 @@
 """Accuracy benchmark: mean geodesic error x100 (unit area, Dijkstra), AUC and seconds per pair.
 
-    python bench/accuracy.py [--data DIR] [--datasets faust,smal,shrec] [--tta 15] [--tta-pairs 20]
+    python bench/accuracy.py [--data DIR] [--datasets faust,smal,shrec] [--tta auto|N] [--tta-pairs 20]
+    python bench/accuracy.py --val bench/val_pairs/faust_train.txt [--model faust] [--methods network,tta]
 
 Every unordered pair (A, B) of test shapes is matched A -> B. Rows: the shipped model without
 TTA (all pairs), with TTA (an evenly spaced subset of --tta-pairs pairs, all with 0), the
@@ -75,11 +76,13 @@ def ground_truth(mesh_a, path_b, gt_a, gt_b):
 
 
 def run(matcher, pairs, label, progress=True):
-    geo, errs, secs, per_pair = {}, [], [], []
+    geo, errs, secs, per_pair, steps, scopes = {}, [], [], [], [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
         secs.append(time.perf_counter() - t)
+        steps.append(res.info.get("tta_steps", 0))
+        scopes.append(res.info.get("tta_scope") or "-")
         gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
         if b not in geo:
             mb = load_mesh(b)
@@ -89,11 +92,13 @@ def run(matcher, pairs, label, progress=True):
         per_pair.append(float(e.mean() * 100))
         if progress:
             print(f"  [{label}] {n + 1}/{len(pairs)} {os.path.basename(a)} -> {os.path.basename(b)}: "
-                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s)", flush=True)
+                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s, TTA {steps[-1]} {scopes[-1]})", flush=True)
     allerr = np.concatenate(errs)
     th, pck = pck_curve(allerr)
     return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)),
-                median_seconds=float(statistics.median(secs)), per_pair=per_pair)
+                median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
+                mean_tta_steps=float(np.mean(steps)), tta_scopes={s: scopes.count(s) for s in set(scopes)},
+                per_pair=per_pair)
 
 
 def _orig_verts(mesh):
@@ -171,11 +176,31 @@ def _store(res_path, ds, rows) -> dict:
     return results
 
 
+def tta_policy(spec):
+    """match.TTAPolicy from 'KEY=VALUE,...' (None: the defaults)."""
+    import dataclasses
+
+    from fmatch_cli.match import TTAPolicy
+
+    fields = {f.name: f.type for f in dataclasses.fields(TTAPolicy)}
+    kw = {}
+    for item in (spec.split(",") if spec else []):
+        key, value = item.split("=")
+        kw[key] = value if fields[key] == "str" else (int(value) if fields[key] == "int" else float(value))
+    return TTAPolicy(**kw)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
     ap.add_argument("--datasets", default="faust,smal,shrec")
-    ap.add_argument("--tta", type=int, default=15)
+    ap.add_argument("--tta", default="auto", help="TTA row: 'auto' (the adaptive rule) or a fixed number of steps")
+    ap.add_argument("--tta-policy", default=None,
+                    help="with --tta auto: KEY=VALUE,... fields of match.TTAPolicy that differ from its defaults")
+    ap.add_argument("--val", default=None,
+                    help="a pairs file of training shapes (bench/val_pairs/*.txt): measure its pairs (all of them) "
+                         "instead of a dataset's test pairs, into bench/results/validation.json; BENCHMARKS.md "
+                         "is left alone")
     ap.add_argument("--tta-pairs", type=int, default=20)
     ap.add_argument("--max-pairs", type=int, default=10 ** 9, help="evenly spaced subset for quick runs")
     ap.add_argument("--zoomout-pairs", type=int, default=10 ** 9)
@@ -191,6 +216,7 @@ def main():
     ap.add_argument("--methods", default="network,tta,zoomout",
                     help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
+    args.tta = args.tta if args.tta == "auto" else int(args.tta)
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     import torch
@@ -202,7 +228,7 @@ def main():
     cache = args.cache_dir or default_cache_dir()
     methods = set(() if args.markdown_only else args.methods.split(","))
     cmd = "python bench/accuracy.py " + " ".join(sys.argv[1:])
-    res_path = os.path.join(HERE, "results", "accuracy.json")
+    res_path = os.path.join(HERE, "results", "validation.json" if args.val else "accuracy.json")
     results = {}
     if os.path.exists(res_path):
         with open(res_path) as fh:
@@ -210,29 +236,34 @@ def main():
     names = []
     for ds in args.datasets.split(","):
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
+    if args.val:
+        names, args.tta_pairs, args.no_markdown = [os.path.splitext(os.path.basename(args.val))[0]], 10 ** 9, True
     for ds in ([] if args.markdown_only else names):  # each measured row records its command
-        pairs = subset(dataset_pairs(args.data, ds), args.max_pairs)
-        model = args.model or ("smal" if ds == "smal" and os.path.exists(
+        pairs = subset(val_pairs(args.data, args.val) if args.val else dataset_pairs(args.data, ds), args.max_pairs)
+        model = args.model or ("smal" if ds.startswith("smal") and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
         rows = {}  # the rows measured now; the others stay as accuracy.json has them when this one ends
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
             rows[f"fmatch ({model} model), no TTA"] = dict(run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA"),
                                                           command=cmd)
-        if "tta" in methods and args.tta > 0 and args.tta_pairs > 0:
+        if "tta" in methods and args.tta != 0 and args.tta_pairs > 0:
             sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
+            policy = tta_policy(args.tta_policy)
+            if args.tta_policy:
+                label += f" ({args.tta_policy})"
             if args.tta_part:
                 i, n = (int(x) for x in args.tta_part.split("/"))
                 sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
             rows[label] = dict(
-                run(Matcher(model, tta=args.tta, cache_dir=cache), sub, "TTA"), command=cmd)
+                run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
             rows["zoomout baseline (WKS + ZoomOut)"] = dict(
                 run(Matcher(method="zoomout", cache_dir=cache), subset(pairs, args.zoomout_pairs), "zoomout"),
                 command=cmd)
-        if ds in PAPER:
+        if ds in PAPER and not args.val:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
-        if ds in PAPER_ZOOMOUT:
+        if ds in PAPER_ZOOMOUT and not args.val:
             rows["paper's ZoomOut"] = {"quoted": PAPER_ZOOMOUT[ds]}
         results = _store(res_path, ds, rows)
     if not args.no_markdown:

@@ -132,7 +132,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5k,50k,200k")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--tta", default="15,30", help="TTA step counts, comma-separated (one column each)")
+    ap.add_argument("--tta", default="15,30", help="TTA step counts or auto, comma-separated (one column each)")
     ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
     ap.add_argument("--train-max-vertices", type=int, default=60000,
                     help="no training step above this size (its autograd memory grows ~150 KB per vertex: "
@@ -150,7 +150,7 @@ def main():
     command = "python bench/speed.py " + " ".join(sys.argv[1:])
     from fmatch_cli.mesh import load_mesh
 
-    ttas = [int(x) for x in str(args.tta).split(",") if x]
+    ttas = [x if x == "auto" else int(x) for x in str(args.tta).split(",") if x]
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
             a, b = make_meshes(size, tmp)

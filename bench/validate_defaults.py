@@ -123,7 +123,7 @@ def write_off(path, verts, faces):
         fh.writelines(f"3 {a} {b} {c}\n" for a, b, c in faces)
 
 
-def partial_section(data):
+def partial_section(data, tta=0):
     import torch
 
     root = os.path.join(data, "FAUST_r")
@@ -139,7 +139,7 @@ def partial_section(data):
                 below_0_8=float((ratios < 0.8).mean()))
     print(f"full pairs of training shapes: area ratio min {full['min_ratio']:.3f}, "
           f"{100 * full['below_0_9']:.1f}% below 0.9, {100 * full['below_0_8']:.1f}% below 0.8", flush=True)
-    matcher, geo, rows = Matcher("faust", tta=0), {}, []
+    matcher, geo, rows = Matcher("faust", tta=tta), {}, []
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         for ia, ib in CUT_SHAPES:
@@ -160,8 +160,8 @@ def partial_section(data):
                         res = matcher.match(path, off(ib), partial=mode)
                     e = geodesic_errors(None, None, res.p2p_ab, new[gt_a[sel]], gt_b[sel], geo=_geo(geo, off(ib)))
                     row["partial" if mode else "full"] = float(e.mean() * 100)
-                row["area_ratio"] = surface_area(mesh.vertices[kept], faces) / areas[ib]
-                row["detected"] = looks_partial(load_mesh(path), row["area_ratio"])  # what the 90% rule says
+                row["area_ratio"] = float(surface_area(mesh.vertices[kept], faces) / areas[ib])
+                row["detected"] = bool(looks_partial(load_mesh(path), row["area_ratio"]))  # what the 90% rule says
                 rows.append(row)
                 print(f"  cut tr_reg_{ia:03d} ({frac:.2f} of its area, ratio to B {row['area_ratio']:.2f}) -> "
                       f"tr_reg_{ib:03d}: as partial {row['partial']:.2f}, as full {row['full']:.2f}, "
@@ -182,6 +182,7 @@ def main():
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
     ap.add_argument("--groups", default="faust_train:faust,smal_train:smal")
     ap.add_argument("--sections", default="refine,partial")
+    ap.add_argument("--tta", default="0", help="partial: TTA of the cut pairs, 'auto' or a number of steps")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "defaults_validation.json"))
     args = ap.parse_args()
     if not os.path.isdir(args.data):
@@ -198,11 +199,31 @@ def main():
     if "refine" in sections:
         results["refine"] = refine_section(args.data, args.groups.split(","))
     if "partial" in sections:
-        results["partial"] = partial_section(args.data)
+        tta = args.tta if args.tta == "auto" else int(args.tta)
+        results["partial" if tta == 0 else f"partial, TTA {tta}"] = partial_section(args.data, tta)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out + ".tmp", "w") as fh:
         json.dump(results, fh, indent=1)
     os.replace(args.out + ".tmp", args.out)
+    print(markdown(results))
+
+
+def markdown(results) -> str:
+    """The tables of docs/defaults.md from the results."""
+    lines = []
+    if "refine" in results:
+        groups = list(results["refine"])
+        lines += ["| setting | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+        for name in SETTINGS:
+            lines.append(f"| {name} | " + " | ".join(f"{results['refine'][g][name]['error']:.2f}" for g in groups) + " |")
+    for key in [k for k in results if k.startswith("partial")]:
+        lines += ["", f"{key}:", "", "| kept area | area ratio to B | as partial | as full | taken as partial by the "
+                  "90% rule |", "|---|---|---|---|---|"]
+        for frac, r in results[key]["by_fraction"].items():
+            cuts = [c for c in results[key]["cuts"] if str(c["fraction"]) == frac]
+            lines.append(f"| {frac} | {r['area_ratio']:.2f} | {r['partial']:.2f} | {r['full']:.2f} | "
+                         f"{sum(c['detected'] for c in cuts)} of {len(cuts)} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

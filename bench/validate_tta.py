@@ -57,6 +57,41 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
     return dict(loss=losses, error=errors, step_seconds=spent / max(steps, 1))
 
 
+def replay(curves_by_scope, policy):
+    """The adaptive rule replayed on recorded curves: [(steps, scope, error at the last evaluated
+    step not after the stop)] per pair. A pair whose first loss is above policy.far_loss follows
+    the curve of policy.far_scope (recorded from the trained weights; the rule's one step of
+    scope "last" before it is left out)."""
+    from fmatch_cli.match import loss_plateau
+
+    out = []
+    near = curves_by_scope["last"]["curves"]
+    far = curves_by_scope.get(policy.far_scope, {}).get("curves")
+    for i, c in enumerate(near):
+        scope, budget = "last", policy.max_steps
+        if c["loss"][0] > policy.far_loss and far is not None:
+            scope, budget, c = policy.far_scope, policy.far_max_steps, far[i]
+        losses = c["loss"][:1]
+        while len(losses) < min(budget, len(c["loss"])) and not loss_plateau(losses, policy.window, policy.min_drop):
+            losses.append(c["loss"][len(losses)])
+        evaluated = sorted(int(t) for t in c["error"] if int(t) <= len(losses))
+        out.append((len(losses), scope, c["error"][str(evaluated[-1])] if str(evaluated[-1]) in c["error"]
+                    else c["error"][evaluated[-1]]))
+    return out
+
+
+def summary(results, policies):
+    """Mean error and steps of each policy on each group (printed)."""
+    for group, by_scope in results.items():
+        if "last" not in by_scope:
+            continue
+        for name, policy in policies.items():
+            rows = replay(by_scope, policy)
+            print(f"{group:18s} {name:40s} error {statistics.mean(r[2] for r in rows):6.2f}  "
+                  f"steps {statistics.mean(r[0] for r in rows):5.1f}  "
+                  f"scopes {','.join(sorted(set(r[1] for r in rows)))}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))

@@ -1,8 +1,11 @@
 """The adaptive TTA rule: its stopping test on synthetic loss sequences, and the rule on small
 meshes (a shape with itself has nothing to adapt to; two different shapes keep falling)."""
 import copy
+import json
 import math
 import os
+import subprocess
+import sys
 import tempfile
 import unittest
 
@@ -115,6 +118,19 @@ class TestAdaptiveTTA(unittest.TestCase):
             self.assertTrue(torch.equal(before[k], v), k)
         with self.assertRaises(FmatchError):
             Matcher(self.model_path, tta="often")
+
+    def test_cli_json_shows_the_rule_and_refuses_a_bad_value(self):
+        out = os.path.join(self.tmp.name, "m.txt")
+        base = [sys.executable, "-m", "fmatch_cli.cli", "match", self.files[0], self.files[0], "-o", out,
+                "--model", self.model_path, "--cache-dir", self.cache, "-q"]
+        r = subprocess.run(base + ["--json"], capture_output=True, text=True)
+        self.assertEqual(r.returncode, 0, r.stderr)
+        info = json.loads(r.stdout)
+        self.assertEqual((info["tta"], info["tta_scope"], info["tta_stop"]), ("auto", "last", "plateau"))
+        self.assertGreater(info["tta_steps"], 0)
+        r = subprocess.run(base + ["--tta", "often"], capture_output=True, text=True)
+        self.assertEqual(r.returncode, 2)
+        self.assertIn("expected 'auto' or a number of steps", r.stderr)
 
 
 if __name__ == "__main__":

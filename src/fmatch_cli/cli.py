@@ -337,8 +337,10 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     elif not quiet:
+        tta = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
+               if res.info.get("tta_steps") else "")
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
-                         f"{res.seconds['total']:.2f} s)")
+                         f"{res.seconds['total']:.2f} s{tta})")
 
 
 class _nullcontext:

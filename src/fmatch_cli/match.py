@@ -70,10 +70,10 @@ class TTAPolicy:
     when the mean loss of the last `window` steps is less than min_drop (relative) below the
     mean of the `window` steps before (loss_plateau), or at the scope's step budget."""
 
-    window: int = 5
+    window: int = 3
     min_drop: float = 0.02
     max_steps: int = 30          # budget with scope "last"
-    far_loss: float = 300.0
+    far_loss: float = 670.0      # first loss: in-domain validation pairs 56-595, out-of-domain 760-1310
     far_scope: str = "head"
     far_max_steps: int = 60      # budget with far_scope
 
