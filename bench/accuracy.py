@@ -76,13 +76,14 @@ def ground_truth(mesh_a, path_b, gt_a, gt_b):
 
 
 def run(matcher, pairs, label, progress=True):
-    geo, errs, secs, per_pair, steps, scopes = {}, [], [], [], [], []
+    geo, errs, secs, per_pair, steps, scopes, first = {}, [], [], [], [], [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
         secs.append(time.perf_counter() - t)
         steps.append(res.info.get("tta_steps", 0))
         scopes.append(res.info.get("tta_scope") or "-")
+        first.append(res.info.get("tta_loss_first"))
         gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
         if b not in geo:
             mb = load_mesh(b)
@@ -98,7 +99,7 @@ def run(matcher, pairs, label, progress=True):
     return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)),
                 median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
                 mean_tta_steps=float(np.mean(steps)), tta_scopes={s: scopes.count(s) for s in set(scopes)},
-                per_pair=per_pair)
+                per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first)
 
 
 def _orig_verts(mesh):

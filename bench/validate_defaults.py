@@ -16,12 +16,10 @@ Writes bench/results/defaults_validation.json and prints the tables.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
 import tempfile
-import warnings
 
 import numpy as np
 
@@ -30,6 +28,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
+from validate_tta import save, start  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors, surface_area  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
@@ -124,8 +123,6 @@ def write_off(path, verts, faces):
 
 
 def partial_section(data, tta=0):
-    import torch
-
     root = os.path.join(data, "FAUST_r")
     off = lambda i: os.path.join(root, "off", f"tr_reg_{i:03d}.off")         # noqa: E731
     vts = lambda i: os.path.join(root, "corres", f"tr_reg_{i:03d}.vts")       # noqa: E731
@@ -156,8 +153,7 @@ def partial_section(data, tta=0):
                 sel = new[gt_a] >= 0
                 row = dict(shape=ia, partner=ib, fraction=frac)
                 for mode in (True, False):
-                    with torch.no_grad():
-                        res = matcher.match(path, off(ib), partial=mode)
+                    res = matcher.match(path, off(ib), partial=mode)
                     e = geodesic_errors(None, None, res.p2p_ab, new[gt_a[sel]], gt_b[sel], geo=_geo(geo, off(ib)))
                     row["partial" if mode else "full"] = float(e.mean() * 100)
                 row["area_ratio"] = float(surface_area(mesh.vertices[kept], faces) / areas[ib])
@@ -185,26 +181,14 @@ def main():
     ap.add_argument("--tta", default="0", help="partial: TTA of the cut pairs, 'auto' or a number of steps")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "defaults_validation.json"))
     args = ap.parse_args()
-    if not os.path.isdir(args.data):
-        sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
-    import torch
-
-    torch.set_num_threads(1)
-    warnings.simplefilter("ignore")
-    results = {}
-    if os.path.exists(args.out):
-        with open(args.out) as fh:
-            results = json.load(fh)
+    results = start(args)
     sections = args.sections.split(",")
     if "refine" in sections:
         results["refine"] = refine_section(args.data, args.groups.split(","))
     if "partial" in sections:
         tta = args.tta if args.tta == "auto" else int(args.tta)
         results["partial" if tta == 0 else f"partial, TTA {tta}"] = partial_section(args.data, tta)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out + ".tmp", "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(args.out + ".tmp", args.out)
+    save(args.out, results)
     print(markdown(results))
 
 

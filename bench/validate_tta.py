@@ -33,6 +33,28 @@ from fmatch_cli.match import Matcher, TTAStage, network_p2p  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 
 
+def start(args) -> dict:
+    """Checks --data (exits when absent), one torch thread, warnings off; the results so far in --out."""
+    if not os.path.isdir(args.data):
+        sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
+    import torch
+
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    if not os.path.exists(args.out):
+        return {}
+    with open(args.out) as fh:
+        return json.load(fh)
+
+
+def save(path, results):
+    """Write results as JSON, atomically."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as fh:
+        json.dump(results, fh, indent=1)
+    os.replace(path + ".tmp", path)
+
+
 def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
     """{'loss': [per step], 'error': {step: error x100}, 'step_seconds': mean}."""
     import torch
@@ -101,17 +123,8 @@ def main():
     ap.add_argument("--eval-at", default="0,5,10,20,30,45,60")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "tta_validation.json"))
     args = ap.parse_args()
-    if not os.path.isdir(args.data):
-        sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
-    import torch
-
-    torch.set_num_threads(1)
-    warnings.simplefilter("ignore")
+    results = start(args)
     eval_at = {int(x) for x in args.eval_at.split(",")}
-    results = {}
-    if os.path.exists(args.out):
-        with open(args.out) as fh:
-            results = json.load(fh)
     matchers, geo = {}, {}
     for scope in args.scopes.split(","):  # every group with the cheap scope first
         for group in args.groups.split(","):
@@ -134,10 +147,7 @@ def main():
             for t in sorted(eval_at):
                 print(f"{group} {scope} step {t}: mean error "
                       f"{statistics.mean(c['error'][t] for c in curves):.2f}", flush=True)
-            os.makedirs(os.path.dirname(args.out), exist_ok=True)
-            with open(args.out + ".tmp", "w") as fh:
-                json.dump(results, fh, indent=1)
-            os.replace(args.out + ".tmp", args.out)
+            save(args.out, results)
 
 if __name__ == "__main__":
     main()
