@@ -31,6 +31,8 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 
 PAPER = {"faust": 1.5, "smal": 3.6, "shrec_cuts": 2.3, "shrec_holes": 6.9}
 PAPER_ZOOMOUT = {"faust": 6.1, "smal": 38.4}
+ZOOMOUT_ROW = "fmatch --method zoomout (no training)"
+RETIRED_ROWS = ("zoomout baseline (WKS + ZoomOut)",)  # replaced by ZOOMOUT_ROW
 
 
 def dataset_pairs(data, name):
@@ -64,7 +66,9 @@ def ground_truth(mesh_a, path_b, gt_a, gt_b):
 
 
 def run(matcher, pairs, label, progress=True):
-    geo, errs, secs, per_pair = {}, [], [], []
+    """Match every pair; the row: mean error, AUC, median seconds, per-pair errors, and each pair's
+    confidence and residuals with their Spearman rank correlation to the error."""
+    geo, errs, secs, per_pair, conf, resid = {}, [], [], [], [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
@@ -76,13 +80,25 @@ def run(matcher, pairs, label, progress=True):
         e = geodesic_errors(None, None, res.p2p_ab, gta, gtb, geo=geo[b])
         errs.append(e)
         per_pair.append(float(e.mean() * 100))
+        conf.append(res.info["confidence"])
+        resid.append(res.info["residuals"])
         if progress:
             print(f"  [{label}] {n + 1}/{len(pairs)} {os.path.basename(a)} -> {os.path.basename(b)}: "
-                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s)", flush=True)
+                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s, confidence {conf[-1]:.2f})", flush=True)
     allerr = np.concatenate(errs)
     th, pck = pck_curve(allerr)
     return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)),
-                median_seconds=float(statistics.median(secs)), per_pair=per_pair)
+                median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
+                per_pair=per_pair, confidence=conf, residuals=resid, spearman=spearman(conf, per_pair))
+
+
+def spearman(x, y) -> float | None:
+    """Spearman rank correlation of two lists (None under 3 values or when one is constant)."""
+    from scipy.stats import spearmanr
+
+    if len(x) < 3 or len(set(x)) < 2 or len(set(y)) < 2:
+        return None
+    return float(spearmanr(x, y).statistic)
 
 
 def _orig_verts(mesh):
@@ -120,14 +136,17 @@ def write_markdown(results):
     lines += [f"    {c}" for c in dict.fromkeys(measured)]
     lines += ["",
              f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", "",
-             "| dataset | method | pairs | error x100 | AUC | s / pair |", "|---|---|---|---|---|---|"]
+             "The Spearman column is the rank correlation between each pair's confidence and its error",
+             "(negative: lower confidence, larger error; docs/confidence.md).", "",
+             "| dataset | method | pairs | error x100 | AUC | s / pair | Spearman |", "|---|---|---|---|---|---|---|"]
     for ds, rows in results.items():
         for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first
             if "quoted" in r:
-                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - |")
+                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - | - |")
             else:
+                sp = "-" if r.get("spearman") is None else f"{r['spearman']:.2f}"
                 lines.append(f"| {ds} | {method} | {r['pairs']} | {r['error']:.2f} | {r['auc']:.3f} | "
-                             f"{r['median_seconds']:.2f} |")
+                             f"{r['median_seconds']:.2f} | {sp} |")
     return "\n".join(lines) + "\n"
 
 
@@ -152,6 +171,9 @@ def _store(res_path, ds, rows) -> dict:
         with open(res_path) as fh:
             results = json.load(fh)
     results.setdefault(ds, {}).update(rows)
+    if ZOOMOUT_ROW in rows:
+        for name in RETIRED_ROWS:
+            results[ds].pop(name, None)
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     tmp = f"{res_path}.{os.getpid()}.tmp"
     with open(tmp, "w") as fh:
@@ -216,7 +238,7 @@ def main():
             rows[label] = dict(
                 run(Matcher(model, tta=args.tta, cache_dir=cache), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
-            rows["zoomout baseline (WKS + ZoomOut)"] = dict(
+            rows[ZOOMOUT_ROW] = dict(
                 run(Matcher(method="zoomout", cache_dir=cache), subset(pairs, args.zoomout_pairs), "zoomout"),
                 command=cmd)
         if ds in PAPER:

@@ -294,7 +294,7 @@ class TestBatchInternalError(unittest.TestCase):
 
         M._worker["m"] = Boom()
         with tempfile.TemporaryDirectory() as d:
-            idx, err, _ = M._run_pair((7, "a.off", "b.off", os.path.join(d, "o.txt"), None))
+            idx, err, _, _ = M._run_pair((7, "a.off", "b.off", os.path.join(d, "o.txt"), None))
             self.assertEqual(idx, 7)
             self.assertIn("RuntimeError: solver exploded", err)
             self.assertFalse(os.listdir(d))

@@ -247,6 +247,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
     import numpy as np
     import torch
 
+    from .confidence import LOW_CONFIDENCE, low_confidence_warning
     from .io_maps import check_writable, write_map, write_text_atomic
     from .match import Matcher, batch_jobs, resolve_pairs, run_batch
     from .match import shard as take_shard
@@ -272,12 +273,19 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
             task = bar.add_task("match", total=len(jobs_), info="")
 
             def done(r):
-                idx, err, sec = r
+                idx, err, sec, conf = r
                 if err:
                     failed.append((idx, err))
-                bar.update(task, advance=1, info=f"{sec:.1f} s" + (" [red]failed[/red]" if err else ""))
+                elif conf < LOW_CONFIDENCE:
+                    doubtful.append((idx, conf))
+                bar.update(task, advance=1, info=f"{sec:.1f} s" + (" [red]failed[/red]" if err else f", confidence {conf:.2f}"))
 
+            doubtful = []
             run_batch(jobs_, kwargs, jobs, on_done=done)
+        if doubtful and not quiet:
+            click.echo(f"fmatch: warning: {len(doubtful)} of {len(jobs_)} maps have a low confidence (below "
+                       f"{LOW_CONFIDENCE}): " + ", ".join(f"pair {i + 1} ({c:.2f})" for i, c in sorted(doubtful)[:10])
+                       + (" ..." if len(doubtful) > 10 else ""), err=True)
         for idx, err in sorted(failed):
             click.echo(f"fmatch: error: pair {idx + 1} ({todo[idx][0]} {todo[idx][1]}): {err}", err=True)
         if failed:
@@ -319,7 +327,9 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
         click.echo(json.dumps(summary, indent=2))
     elif not quiet:
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
-                         f"{res.seconds['total']:.2f} s)")
+                         f"{res.seconds['total']:.2f} s, confidence {res.info['confidence']:.2f})")
+    if not quiet and res.info["confidence"] < LOW_CONFIDENCE:
+        click.echo(low_confidence_warning(res.info), err=True)
 
 
 class _nullcontext:

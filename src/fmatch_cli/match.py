@@ -14,10 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from . import axiomatic, confidence
 from .checkpoint import load_model
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, laplacian_fmap, nn_query_both, p2p_to_fmap,
+from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
@@ -212,12 +213,12 @@ class Matcher:
 
     def _shape(self, path):
         mesh, shape, _ = load_shape(path, self.k, self.cache_dir)
-        return mesh, ShapeOps.from_shape(shape, self.device)
+        return mesh, shape, ShapeOps.from_shape(shape, self.device)
 
     def match(self, path_a, path_b, both: bool = False, partial: bool | None = None) -> MatchResult:
         t = {"start": time.perf_counter()}
-        mesh_a, ops_a = self._shape(path_a)
-        mesh_b, ops_b = self._shape(path_b)
+        mesh_a, shape_a, ops_a = self._shape(path_a)
+        mesh_b, shape_b, ops_b = self._shape(path_b)
         t["preprocess"] = time.perf_counter()
         area_ratio = float(mesh_area(mesh_a) / max(mesh_area(mesh_b), 1e-30))
         if partial is None:
@@ -225,7 +226,9 @@ class Matcher:
         info = dict(vertices_a=mesh_a.n_original, vertices_b=mesh_b.n_original, method=self.method,
                     partial=bool(partial))
         if self.method == "zoomout":
-            C_ba, p2p_ab, p2p_ba = self._zoomout(ops_a, ops_b, both)
+            p2p_ab, p2p_ba, C_ba, solved = axiomatic.match_shapes(shape_a, shape_b, transport=not partial)
+            p2p_ab, p2p_ba, C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
+            info.update(solved)
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
@@ -245,25 +248,26 @@ class Matcher:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
             info.update(tta_steps=self.tta, tta_scope=self.tta_scope, **opts, **model.learned())
             t["map"] = time.perf_counter()
-        res = MatchResult(p2p_ab=to_original(p2p_ab.cpu().numpy(), mesh_a, mesh_b),
-                          p2p_ba=None if p2p_ba is None else to_original(p2p_ba.cpu().numpy(), mesh_b, mesh_a),
+        p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
+        info.update(map_confidence(shape_a, shape_b, p2p_ab, p2p_ba))
+        t["confidence"] = time.perf_counter()
+        res = MatchResult(p2p_ab=to_original(p2p_ab, mesh_a, mesh_b),
+                          p2p_ba=None if p2p_ba is None else to_original(p2p_ba, mesh_b, mesh_a),
                           C_ba=C_ba.cpu().numpy(), info=info)
         # network: TTA steps and the features; map: point-map extraction and refinement
         res.seconds = dict(preprocess=t["preprocess"] - t["start"], network=t["network"] - t["preprocess"],
-                           map=t["map"] - t["network"], total=time.perf_counter() - t["start"])
+                           map=t["map"] - t["network"], confidence=t["confidence"] - t["map"],
+                           total=time.perf_counter() - t["start"])
         return res
 
-    def _zoomout(self, ops_a, ops_b, both):
-        k0 = min(30, self.k)
-        C_ab = laplacian_fmap(ops_a.wks, ops_b.wks, ops_a.evals, ops_b.evals, ops_a.evecs_trans,
-                              ops_b.evecs_trans, k0)
-        # C_ba from descriptors the other way round, refined by ZoomOut up to k
-        C_ba0 = laplacian_fmap(ops_b.wks, ops_a.wks, ops_b.evals, ops_a.evals, ops_b.evecs_trans,
-                               ops_a.evecs_trans, k0)
-        k_final = min(self.k, 100)
-        p2p_ab, C_ba = zoomout(C_ba0, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k_final)
-        p2p_ba = zoomout(C_ab, ops_b.evecs, ops_a.evecs, ops_b.evecs_trans, k_final)[0] if both else None
-        return C_ba, p2p_ab, p2p_ba
+
+def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
+    """info entries for the map p2p_ab (cleaned vertices; p2p_ba when computed):
+    confidence in [0, 1] and the raw residuals (confidence.py)."""
+    res = confidence.residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
+                               shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
+    return dict(confidence=round(confidence.score(res), 4),
+                residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
 
 
 def looks_partial(mesh_a, area_ratio: float) -> bool:
@@ -332,7 +336,8 @@ def _init_pool_worker(kwargs):
 
 
 def _run_pair(job):
-    """Match one pair and write its outputs; returns (index, error or None, seconds)."""
+    """Match one pair and write its outputs; returns (index, error or None, seconds, the map's
+    confidence or None)."""
     from .io_maps import write_map
 
     idx, a, b, out, out_ba = job
@@ -342,11 +347,11 @@ def _run_pair(job):
         write_map(out, res.p2p_ab)
         if out_ba is not None:
             write_map(out_ba, res.p2p_ba)
-        return idx, None, time.perf_counter() - t0
+        return idx, None, time.perf_counter() - t0, res.info["confidence"]
     except FmatchError as exc:
-        return idx, str(exc), time.perf_counter() - t0
+        return idx, str(exc), time.perf_counter() - t0, None
     except Exception as exc:  # one broken pair must not end the batch; it is reported with the rest
-        return idx, f"internal error ({type(exc).__name__}: {str(exc)[:200]})", time.perf_counter() - t0
+        return idx, f"internal error ({type(exc).__name__}: {str(exc)[:200]})", time.perf_counter() - t0, None
 
 
 def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
@@ -364,7 +369,7 @@ def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
 
 
 def run_batch(jobs, matcher_kwargs: dict, n_jobs: int = 1, on_done=None) -> list[tuple]:
-    """Run jobs with one model load per process; returns [(index, error, seconds)]."""
+    """Run jobs with one model load per process; returns [(index, error, seconds, confidence)]."""
     results = []
     if n_jobs <= 1:
         _init_worker(matcher_kwargs)

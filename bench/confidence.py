@@ -1,0 +1,157 @@
+"""How well `fmatch match`'s confidence ranks maps by their true error.
+
+    python bench/confidence.py --split val  [--pairs 16]   # validation pairs of training shapes: fit
+    python bench/confidence.py --split test [--pairs 0]    # test pairs: Spearman rows (0: all pairs)
+
+Groups: FAUST_r with the FAUST model; SMAL_r with the FAUST model and with the SMAL model (good,
+poor and wrong maps); each pair matched without TTA (--tta) by the shipped default otherwise.
+--split val draws evenly spaced pairs of training shapes (FAUST_r tr_reg_000-079 mixing same
+and different people; SMAL_r train.txt), stores each pair's residuals and error in
+bench/results/confidence_val.json and fits the logistic model of confidence.py (printed, to be
+copied there). --split test measures test pairs and writes the "Confidence" section of
+BENCHMARKS.md from bench/results/confidence.json (one row per group).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, "..", "src"))
+
+from accuracy import cpu_name, dataset_pairs, replace_section, run, subset  # noqa: E402
+from fmatch_cli import confidence  # noqa: E402
+from fmatch_cli.match import Matcher  # noqa: E402
+
+GROUPS = (("faust", "faust"), ("smal", "faust"), ("smal", "smal"))  # (dataset, model)
+
+
+def training_pairs(data, ds):
+    """All unordered pairs of training shapes as dataset_pairs gives test ones."""
+    root = os.path.join(data, "FAUST_r" if ds == "faust" else "SMAL_r")
+    if ds == "faust":
+        names = [f"tr_reg_{i:03d}" for i in range(80)]
+    else:
+        with open(os.path.join(root, "train.txt")) as fh:
+            names = [ln.strip() for ln in fh if ln.strip()]
+    f = lambda sub, n, ext: os.path.join(root, sub, n + ext)
+    return [(f("off", a, ".off"), f("off", b, ".off"), f("corres", a, ".vts"), f("corres", b, ".vts"))
+            for i, a in enumerate(names) for b in names[i + 1:]]
+
+
+def faust_mixed(pairs, m):
+    """m FAUST_r pairs, half of one person (index // 10 alike), half of two, evenly spaced."""
+    person = lambda p: int(os.path.basename(p)[7:10]) // 10
+    same = [p for p in pairs if person(p[0]) == person(p[1])]
+    other = [p for p in pairs if person(p[0]) != person(p[1])]
+    return subset(same, m // 2) + subset(other, m - m // 2)
+
+
+def fit(rows, l2: float = 1e-2):
+    """Logistic regression of 'error < GOOD_ERROR' on the residual features: (intercept, weights)."""
+    from scipy.optimize import minimize
+
+    X = np.array([confidence.features(r) for r in rows["residuals"]])
+    y = (np.array(rows["error"]) < confidence.GOOD_ERROR).astype(float)
+    mu, sd = X.mean(0), X.std(0) + 1e-12
+    Z = (X - mu) / sd
+
+    def loss(w):
+        z = w[0] + Z @ w[1:]
+        p = 1 / (1 + np.exp(-z))
+        g = p - y
+        return (np.logaddexp(0, z) - y * z).mean() + l2 * (w[1:] ** 2).sum(), \
+            np.concatenate([[g.mean()], Z.T @ g / len(y) + 2 * l2 * w[1:]])
+
+    w = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B").x
+    weights = w[1:] / sd
+    return float(w[0] - (mu * weights).sum()), weights
+
+
+def main():
+    from accuracy import spearman
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
+    ap.add_argument("--split", choices=["val", "test"], required=True)
+    ap.add_argument("--pairs", type=int, default=None, help="pairs per group, evenly spaced [val 16, test 0: all]")
+    ap.add_argument("--tta", type=int, default=0)
+    ap.add_argument("--groups", default=",".join(f"{d}:{m}" for d, m in GROUPS))
+    ap.add_argument("--fit-only", action="store_true", help="val: refit from confidence_val.json")
+    ap.add_argument("--no-markdown", action="store_true")
+    args = ap.parse_args()
+    if not os.path.isdir(args.data):
+        sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
+    import torch
+
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    m = args.pairs if args.pairs is not None else (16 if args.split == "val" else 0)
+    out = os.path.join(HERE, "results", "confidence_val.json" if args.split == "val" else "confidence.json")
+    results = json.load(open(out)) if os.path.exists(out) else {}
+    cmd = "python bench/confidence.py " + " ".join(sys.argv[1:])
+    for group in ([] if args.fit_only else args.groups.split(",")):
+        ds, model = group.split(":")
+        method = "zoomout" if model == "zoomout" else "network"
+        if args.split == "val":
+            pairs = training_pairs(args.data, ds)
+            pairs = faust_mixed(pairs, m) if ds == "faust" else subset(pairs, m)
+        else:
+            pairs = dataset_pairs(args.data, ds)
+            pairs = subset(pairs, m) if m else pairs
+        matcher = Matcher(method=method) if method == "zoomout" else Matcher(model, tta=args.tta)
+        r = run(matcher, pairs, group)
+        row = dict(dataset=ds, model=model, tta=args.tta, pairs=r["pairs"], error=r["per_pair"],
+                   confidence=r["confidence"], residuals=r["residuals"], spearman=r["spearman"], command=cmd,
+                   per_residual={n: spearman([x[n] if x[n] is not None else np.nan for x in r["residuals"]],
+                                             r["per_pair"]) for n in confidence.WEIGHTS})
+        results[group] = row
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        with open(out + ".tmp", "w") as fh:
+            json.dump(results, fh, indent=1)
+        os.replace(out + ".tmp", out)
+        print(f"{group}: {r['pairs']} pairs, mean error {np.mean(r['per_pair']):.2f}, "
+              f"Spearman(confidence, error) {r['spearman']}", flush=True)
+    if args.split == "val":
+        rows = {"error": [], "residuals": []}
+        for g in results.values():
+            rows["error"] += g["error"]
+            rows["residuals"] += g["residuals"]
+        b, w = fit(rows)
+        print("INTERCEPT =", round(b, 3))
+        print("WEIGHTS =", {n: round(float(x), 3) for n, x in zip(confidence.WEIGHTS, w)})
+        conf = [confidence.score(r, b, w) for r in rows["residuals"]]
+        print("Spearman on the validation pairs with these weights:", spearman(conf, rows["error"]))
+        return
+    if not args.no_markdown:
+        replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Confidence", markdown(results))
+
+
+def markdown(results) -> str:
+    lines = ["## Confidence", "",
+             "Spearman rank correlation between `fmatch match`'s confidence and the pair's true mean geodesic",
+             "error (negative: the lower the confidence, the worse the map), and how many pairs the warning",
+             f"(confidence below {confidence.LOW_CONFIDENCE}) flags among the good (error < {confidence.GOOD_ERROR}) and",
+             "the bad maps. Measured by:", ""]
+    lines += [f"    {c}" for c in dict.fromkeys(r["command"] for r in results.values())]
+    lines += ["", f"Machine: {cpu_name()}.", "",
+              "| dataset | model | TTA | pairs | mean error | Spearman | warned: good maps | warned: bad maps |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in results.values():
+        err, conf = np.array(r["error"]), np.array(r["confidence"])
+        good, warn = err < confidence.GOOD_ERROR, conf < confidence.LOW_CONFIDENCE
+        frac = lambda sel: f"{int((warn & sel).sum())} / {int(sel.sum())}"
+        sp = "-" if r["spearman"] is None else f"{r['spearman']:.2f}"
+        lines.append(f"| {r['dataset']} | {r['model']} | {r['tta']} | {r['pairs']} | {err.mean():.2f} | {sp} | "
+                     f"{frac(good)} | {frac(~good)} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

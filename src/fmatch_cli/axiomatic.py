@@ -1,0 +1,213 @@
+"""Training-free functional maps: WKS descriptors, the energy of Ren et al. 2018 (BCICP),
+solved with L-BFGS, then refined by ZoomOut.
+
+Direction: the solver returns C_ba (k0, k0), taking coefficients on B to A (maps.py's
+convention: p2p_ab is read from C_ba). In the energy B is the source and A the target:
+
+    E(C) = w_desc   / 2 ||C D_b - D_a||^2                       descriptor preservation
+         + w_lap    / 2 sum_ij C_ij^2 (lambda_a,i - lambda_b,j)^2 / s   Laplacian commutativity
+         + w_dcomm  / 2 sum_f ||C X_b^f - X_a^f C||^2            descriptor commutativity
+         + w_orient / 2 sum_f ||C O_b^f - O_a^f C||^2            orientation preservation
+
+D = Phi^+ F (k0, p) are the descriptors' coefficients, X^f = Phi^+ diag(f) Phi the
+multiplication by descriptor f, and O^f = Phi^+ (g -> <n, grad f x grad g>) Phi the operator
+of Ren et al. 2018: it commutes with the map only where the map keeps the surface's
+orientation, which intrinsic descriptors (symmetric under a left/right flip) cannot tell.
+s normalises the eigenvalue differences to unit Frobenius norm.
+
+Everything is plain numpy (float64); the energy and its gradient are closed-form.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .spectral import wks
+
+# chosen on 20 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
+K0 = 40            # size of the solved map
+N_DESCR = 100      # WKS energies computed; every DESCR_STEP-th is kept
+DESCR_STEP = 5
+WKS_EIG = 50       # eigenpairs the descriptors are built from
+W_DESC, W_LAP, W_DCOMM, W_ORIENT = 1.0, 1e-2, 1e-1, 1e-1
+LBFGS_ITERS = 300
+K_FINAL = 200      # ZoomOut's last size
+ZOOM_STEP = 5
+SAMPLES = 1000     # farthest-point samples per shape for ZoomOut's sizes before the last
+
+
+@dataclass
+class SpectralData:
+    """What the solver needs of one shape (n vertices, k >= k0 eigenpairs), plain numpy.
+
+    evals (k,), evecs (n, k) M-orthonormal, mass (n,); grad_x, grad_y (n, n) sparse tangent
+    gradients in the frames of the shape's normals, or None (point cloud: no orientation).
+    """
+
+    evals: np.ndarray
+    evecs: np.ndarray
+    mass: np.ndarray
+    grad_x: object = None
+    grad_y: object = None
+
+    @property
+    def oriented(self) -> bool:
+        return self.grad_x is not None
+
+
+def descriptors(s: SpectralData, n_descr: int = N_DESCR, step: int = DESCR_STEP, n_eig: int = WKS_EIG):
+    """(n, p) WKS channels (unit L2(M) norm) from the first n_eig eigenpairs, every step-th kept."""
+    d = wks(s.evals, s.evecs, n_descr=n_descr, n_eig=min(n_eig, s.evals.shape[0]), mass=s.mass)
+    return d[:, ::step]
+
+
+def _operators(s: SpectralData, desc: np.ndarray, k0: int, orient: bool):
+    """(D (k0, p), X (p, k0, k0), O (p, k0, k0) or None) of one shape."""
+    phi = s.evecs[:, :k0].astype(np.float64)
+    phi_t = np.ascontiguousarray((phi * s.mass[:, None]).T)       # Phi^+ = Phi^T M
+    D = phi_t @ desc
+    weighted = lambda f, g: phi_t @ (f.T[:, :, None] * g[None])   # Phi^+ diag(f_p) g, (p, k0, k0)
+    X = weighted(desc, phi)
+    O = None
+    if orient:
+        gx_phi, gy_phi = s.grad_x @ phi, s.grad_y @ phi            # (n, k0) gradients of the basis
+        fx, fy = s.grad_x @ desc, s.grad_y @ desc                  # (n, p) descriptors' gradients
+        # <n, grad f x grad g> = fx gy - fy gx in the tangent frame (bx, by = n x bx)
+        O = weighted(fx, gy_phi) - weighted(fy, gx_phi)
+    return D, X, O
+
+
+def _unit(ops_a, ops_b):
+    """Scale each pair of operators (X_a^f, X_b^f) to a common unit size: the terms weigh every
+    descriptor alike, whatever its energy."""
+    s = np.sqrt(0.5 * ((ops_a ** 2).sum((1, 2)) + (ops_b ** 2).sum((1, 2)))) + 1e-30
+    return ops_a / s[:, None, None], ops_b / s[:, None, None]
+
+
+def energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, evals_a, evals_b, weights):
+    """The energy's closure: f(c) -> (E, dE/dc) over the flattened C_ba (k0 * k0,)."""
+    w_desc, w_lap, w_dcomm, w_orient = weights
+    lap = (evals_a[:k0, None] - evals_b[None, :k0]) ** 2
+    lap = lap / (np.linalg.norm(lap) + 1e-30)
+    comm = [(w, P, Q) for w, P, Q in ((w_dcomm, X_b, X_a), (w_orient, O_b, O_a)) if w > 0 and P is not None]
+
+    def f(c):
+        C = c.reshape(k0, k0)
+        R = C @ D_b - D_a
+        E = 0.5 * w_desc * (R * R).sum() + 0.5 * w_lap * (lap * C * C).sum()
+        G = w_desc * R @ D_b.T + w_lap * lap * C
+        for w, P, Q in comm:  # R_f = C P_f - Q_f C; dE = R_f P_f^T - Q_f^T R_f
+            Rf = np.matmul(C[None], P) - np.matmul(Q, C[None])
+            E += 0.5 * w * (Rf * Rf).sum()
+            G += w * (np.matmul(Rf, P.transpose(0, 2, 1)) - np.matmul(Q.transpose(0, 2, 1), Rf)).sum(0)
+        return E, G.ravel()
+
+    return f
+
+
+def initial_map(s_a: SpectralData, s_b: SpectralData, k0: int) -> np.ndarray:
+    """C_ba with only the constant functions matched (their signs taken from the eigenvectors)."""
+    C = np.zeros((k0, k0))
+    C[0, 0] = np.sign(s_a.evecs[:, 0].sum()) * np.sign(s_b.evecs[:, 0].sum()) or 1.0
+    return C
+
+
+def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = K0, weights=None, n_descr: int = N_DESCR,
+               step: int = DESCR_STEP, n_eig: int = WKS_EIG, iters: int = LBFGS_ITERS, orient: bool = True):
+    """(C_ba (k0, k0), info dict): the energy's minimiser by L-BFGS-B from initial_map.
+    The orientation term is used where both shapes have gradient operators (faces) and orient."""
+    from scipy.optimize import fmin_l_bfgs_b
+
+    weights = tuple(weights or (W_DESC, W_LAP, W_DCOMM, W_ORIENT))
+    k0 = int(min(k0, s_a.evals.shape[0], s_b.evals.shape[0]))
+    use_orient = bool(orient and weights[3] > 0 and s_a.oriented and s_b.oriented)
+    desc_a = descriptors(s_a, n_descr, step, n_eig)
+    desc_b = descriptors(s_b, n_descr, step, n_eig)
+    D_a, X_a, O_a = _operators(s_a, desc_a, k0, use_orient)
+    D_b, X_b, O_b = _operators(s_b, desc_b, k0, use_orient)
+    X_a, X_b = _unit(X_a, X_b)
+    if use_orient:
+        O_a, O_b = _unit(O_a, O_b)
+    scale = np.sqrt((D_a ** 2).sum() + (D_b ** 2).sum()) / np.sqrt(2) + 1e-30  # unit-size descriptor term
+    f = energy_terms(k0, D_a / scale, D_b / scale, X_a, X_b, O_a, O_b, np.asarray(s_a.evals, np.float64),
+                     np.asarray(s_b.evals, np.float64), weights if use_orient else weights[:3] + (0.0,))
+    c, E, run = fmin_l_bfgs_b(f, initial_map(s_a, s_b, k0).ravel(), maxiter=iters)
+    info = dict(k0=k0, descriptors=int(desc_a.shape[1]), orientation=use_orient,
+                lbfgs_iterations=int(run["nit"]), energy=float(E))
+    return c.reshape(k0, k0), info
+
+
+def farthest_points(points: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
+    """(m,) indices of a farthest-point sample of points (n, d) (Euclidean), from a seeded start."""
+    n = points.shape[0]
+    if m >= n:
+        return np.arange(n)
+    idx = np.empty(m, dtype=np.int64)
+    idx[0] = np.random.default_rng(seed).integers(n)
+    d = ((points - points[idx[0]]) ** 2).sum(1)
+    for i in range(1, m):
+        idx[i] = int(d.argmax())
+        d = np.minimum(d, ((points - points[idx[i]]) ** 2).sum(1))
+    return idx
+
+
+def zoomout_sampled(C_ba, evecs_a, evecs_b, sub_a, sub_b, k_final: int, step: int):
+    """Bidirectional ZoomOut (Melzi et al. 2019) on vertex samples sub_a (m_a,), sub_b (m_b,):
+    C_ba (k0, k0) grows by step to k_final. At each size the maps both ways between the
+    samples are the nearest neighbours between Phi_a C_ba and Phi_b (maps.nn_query_both), and
+    the next C_ba averages the least-squares fit of each, Phi_a[sub_a] C = Phi_b[p2p_ab] and
+    (Phi_b[sub_b] C_ab = Phi_a[p2p_ba])^T, as maps.zoomout_both does at full resolution.
+    Returns the (k_final, k_final) C_ba; its full-resolution maps are the caller's."""
+    import torch
+
+    from .maps import nn_query_both
+
+    ea = torch.as_tensor(np.ascontiguousarray(evecs_a[sub_a]), dtype=torch.float64)
+    eb = torch.as_tensor(np.ascontiguousarray(evecs_b[sub_b]), dtype=torch.float64)
+    C = torch.as_tensor(C_ba, dtype=torch.float64)
+    k = C.shape[0]
+    while k < k_final:
+        p2p_ab, p2p_ba = nn_query_both(ea[:, :k] @ C, eb[:, :k])
+        k = min(k + step, k_final)
+        C = 0.5 * (torch.linalg.lstsq(ea[:, :k], eb[p2p_ab, :k]).solution
+                   + torch.linalg.lstsq(eb[:, :k], ea[p2p_ba, :k]).solution.T)
+    return C.numpy()
+
+
+def spectral_data(shape, orient: bool = True) -> SpectralData:
+    """SpectralData (float64) of a spectral.SpectralShape; no gradients (no orientation term)
+    for a point cloud, whose PCA normals have no consistent side."""
+    f64 = lambda a: np.asarray(a, dtype=np.float64)
+    oriented = orient and len(shape.faces) > 0
+    return SpectralData(f64(shape.evals), f64(shape.evecs), f64(shape.mass),
+                        shape.grad_x.astype(np.float64) if oriented else None,
+                        shape.grad_y.astype(np.float64) if oriented else None)
+
+
+def match_shapes(shape_a, shape_b, k0: int = K0, k_final: int = K_FINAL, step: int = ZOOM_STEP,
+                 samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True):
+    """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
+
+    solve_fmap at k0, ZoomOut both ways on farthest-point samples up to k_final
+    (zoomout_sampled), then the full-resolution maps of the final size from maps.zoomout_both
+    (its averaged functional map; the final maps from the entropic transport plan, or nearest
+    neighbours without transport, as for a partial A whose area cannot cover all of B)."""
+    import torch
+
+    from .maps import nn_query_both, sinkhorn_maps, spectral_points
+
+    s_a, s_b = spectral_data(shape_a, orient), spectral_data(shape_b, orient)
+    C_ba, info = solve_fmap(s_a, s_b, k0=k0, weights=weights, orient=orient)
+    k_final = int(min(k_final, s_a.evals.shape[0], s_b.evals.shape[0]))
+    sub_a = farthest_points(shape_a.vertices, samples)
+    sub_b = farthest_points(shape_b.vertices, samples)
+    C_ba = zoomout_sampled(C_ba, s_a.evecs, s_b.evecs, sub_a, sub_b, k_final, step)
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+    points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
+    if transport:
+        p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass))
+    else:
+        p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
+    info.update(k_final=k_final, zoomout_step=step, samples=int(len(sub_a)))
+    return p2p_ab.numpy(), p2p_ba.numpy(), C_ba, info

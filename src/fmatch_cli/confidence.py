@@ -1,0 +1,104 @@
+"""How far to trust a point map: cheap residuals of the map fmatch wrote, and a score in [0, 1].
+
+Direction: p2p_ab (n_a,) gives for each vertex of A a vertex of B; p2p_ba (n_b,) the other way,
+when the match computed it. All inputs are the cleaned shapes' (unit-area coordinates, vertex
+areas), so the residuals do not depend on the user's units.
+
+Residuals (each 0 for an isometry matched exactly, larger when the map is worse):
+- orthogonality: ||C^T C - I||_F / sqrt(k) for C_ba = Phi_a^+ Pi_ab Phi_b on the first k
+  eigenfunctions (an area-preserving map of an isometry has an orthogonal functional map);
+- area: the total variation between A's vertex areas carried to B by the map and B's own,
+  in [0, 1] (a map that piles a region onto a small part of B, and leaves the rest uncovered);
+- bijectivity: the area-weighted mean distance (unit-area A) from a vertex of A to where
+  p2p_ba sends its image back (the two directions disagree where the map is wrong);
+- orientation: the share of A's area whose triangles land on B turned over (a left/right
+  mirrored map is an isometry too, and only this residual sees it); None for point clouds.
+
+The score is a logistic model of the log residuals, fitted on validation pairs of training
+shapes (docs/confidence.md): the chance that the map's mean geodesic error is below
+GOOD_ERROR (x100, unit area).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+K_ORTHO = 50        # eigenfunctions of the orthogonality residual
+GOOD_ERROR = 5.0    # a map with a mean geodesic error x100 below this counts as good
+# logistic model over log(residual + floor): intercept, then one weight per residual; a missing
+# residual (no p2p_ba, a point cloud) takes the value a good map typically has
+FLOORS = dict(orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3)
+TYPICAL = dict(orthogonality=0.3, area=0.2, bijectivity=0.01, orientation=0.01)
+INTERCEPT = 0.0
+WEIGHTS = dict(orthogonality=-1.0, area=-1.0, bijectivity=-1.0, orientation=-1.0)
+LOW_CONFIDENCE = 0.5  # fmatch match warns below this
+
+
+def orthogonality(evecs_a, mass_a, evecs_b, p2p_ab, k: int = K_ORTHO) -> float:
+    """||C^T C - I||_F / sqrt(k), C_ba (k, k) = Phi_a^T M_a Phi_b[p2p_ab] (M-orthonormal bases)."""
+    k = int(min(k, evecs_a.shape[1], evecs_b.shape[1]))
+    C = (evecs_a[:, :k] * mass_a[:, None]).T @ evecs_b[p2p_ab, :k]
+    return float(np.linalg.norm(C.T @ C - np.eye(k)) / math.sqrt(k))
+
+
+def area_distortion(mass_a, mass_b, p2p_ab) -> float:
+    """Total variation in [0, 1] between A's area pushed to B through p2p_ab and B's area."""
+    pushed = np.bincount(p2p_ab, weights=mass_a / mass_a.sum(), minlength=mass_b.shape[0])
+    return float(0.5 * np.abs(pushed - mass_b / mass_b.sum()).sum())
+
+
+def bijectivity(xyz_a, mass_a, p2p_ab, p2p_ba) -> float:
+    """Area-weighted mean |x_a[p2p_ba[p2p_ab[i]]] - x_a[i]| over A (unit-area coordinates)."""
+    back = p2p_ba[p2p_ab]
+    d = np.linalg.norm(xyz_a[back] - xyz_a, axis=1)
+    return float((mass_a * d).sum() / mass_a.sum())
+
+
+def orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab) -> float | None:
+    """Share of A's area (over triangles whose image is not degenerate) whose image triangle
+    on B faces against B's surface normal there; None without faces on either shape."""
+    if len(faces_a) == 0 or len(faces_b) == 0:
+        return None
+    from .spectral import vertex_normals
+
+    normals_b = vertex_normals(xyz_b, faces_b)
+    fa = np.asarray(faces_a)
+    area_a = 0.5 * np.linalg.norm(np.cross(xyz_a[fa[:, 1]] - xyz_a[fa[:, 0]], xyz_a[fa[:, 2]] - xyz_a[fa[:, 0]]), axis=1)
+    img = p2p_ab[fa]                                                   # (m, 3) vertices of B
+    n_img = np.cross(xyz_b[img[:, 1]] - xyz_b[img[:, 0]], xyz_b[img[:, 2]] - xyz_b[img[:, 0]])
+    side = (n_img * normals_b[img].sum(1)).sum(1)
+    proper = (img[:, 0] != img[:, 1]) & (img[:, 1] != img[:, 2]) & (img[:, 0] != img[:, 2])
+    total = area_a[proper].sum()
+    if total <= 0:
+        return 1.0  # every triangle collapsed: nothing of A's orientation survives
+    return float(area_a[proper & (side < 0)].sum() / total)
+
+
+def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, p2p_ab, p2p_ba=None) -> dict:
+    """All four residuals of the map p2p_ab (and p2p_ba when given; else bijectivity is None)."""
+    p2p_ab = np.asarray(p2p_ab, dtype=np.int64)
+    return dict(orthogonality=orthogonality(evecs_a, mass_a, evecs_b, p2p_ab),
+                area=area_distortion(mass_a, mass_b, p2p_ab),
+                bijectivity=None if p2p_ba is None else bijectivity(xyz_a, mass_a, p2p_ab, np.asarray(p2p_ba)),
+                orientation=orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab))
+
+
+def features(res: dict) -> np.ndarray:
+    """The logistic model's inputs: log(residual + floor), TYPICAL where a residual is missing."""
+    return np.array([math.log((TYPICAL[n] if res.get(n) is None else res[n]) + FLOORS[n]) for n in WEIGHTS])
+
+
+def score(res: dict, intercept: float | None = None, weights=None) -> float:
+    """Confidence in [0, 1] from residuals (the logistic model; weights as WEIGHTS' order)."""
+    w = np.array(list(WEIGHTS.values()) if weights is None else weights, dtype=np.float64)
+    z = (INTERCEPT if intercept is None else intercept) + float(features(res) @ w)
+    return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+
+
+def low_confidence_warning(info: dict) -> str:
+    """The one stderr line fmatch match prints for a map below LOW_CONFIDENCE (info: MatchResult.info)."""
+    res = info.get("residuals", {})
+    worst = ", ".join(f"{n} {v:.3g}" for n, v in res.items() if v is not None)
+    return (f"fmatch: warning: low confidence in this map ({info['confidence']:.2f} < {LOW_CONFIDENCE}): "
+            f"parts of A are probably matched to the wrong region of B (residuals: {worst}; docs/confidence.md)")

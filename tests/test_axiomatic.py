@@ -1,0 +1,96 @@
+"""The training-free path (axiomatic.py): the BCICP energy's solver and ZoomOut, on the CC0
+example humans, whose files share one vertex order (the ground truth is the identity)."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from fmatch_cli import axiomatic
+from fmatch_cli.maps import laplacian_fmap, zoomout
+from fmatch_cli.nn.diffusion_net import ShapeOps
+from fmatch_cli.preprocess import load_shape
+
+torch.set_num_threads(1)
+HERE = os.path.dirname(os.path.abspath(__file__))
+EX = os.path.join(HERE, "..", "examples", "meshes")
+
+
+@pytest.fixture(scope="module")
+def humans(tmp_path_factory):
+    cache = str(tmp_path_factory.mktemp("cache"))
+    return [load_shape(os.path.join(EX, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
+
+
+def error(shape_b, p2p_ab):
+    """Mean Euclidean distance (unit-area B) from each vertex's image to its true match (itself)."""
+    return float(np.linalg.norm(shape_b.vertices[p2p_ab] - shape_b.vertices, axis=1).mean())
+
+
+def old_path(shape_a, shape_b):
+    """The previous baseline: WKS with Laplacian commutativity (closed form) at 30, one-way ZoomOut to 100."""
+    oa, ob = ShapeOps.from_shape(shape_a), ShapeOps.from_shape(shape_b)
+    C_ba = laplacian_fmap(ob.wks, oa.wks, ob.evals, oa.evals, ob.evecs_trans, oa.evecs_trans, 30)
+    return zoomout(C_ba, oa.evecs, ob.evecs, oa.evecs_trans, 100)[0].numpy()
+
+
+def test_beats_the_old_baseline(humans):
+    a, b = humans
+    p2p_ab, p2p_ba, C_ba, info = axiomatic.match_shapes(a, b)
+    assert p2p_ab.shape == (len(a.vertices),) and p2p_ba.shape == (len(b.vertices),)
+    assert C_ba.shape == (200, 200) and info["orientation"]
+    new, old = error(b, p2p_ab), error(b, old_path(a, b))
+    assert new < 0.5 * old, (new, old)
+    assert error(a, p2p_ba) < 0.5 * old
+
+
+def test_orientation_term_is_what_separates_left_from_right(humans):
+    """The functional maps of the true map and of the left/right mirrored one: the descriptor
+    terms hardly tell them apart (WKS is intrinsic), the orientation term does."""
+    from scipy.spatial import cKDTree
+
+    a, b = humans
+    s_a, s_b = axiomatic.spectral_data(a), axiomatic.spectral_data(b)
+    k0 = axiomatic.K0
+    mirror = cKDTree(a.vertices).query(a.vertices * np.array([-1.0, 1.0, 1.0]))[1]  # rest pose's self-map
+    ops = [axiomatic._operators(s, axiomatic.descriptors(s), k0, True) for s in (s_a, s_b)]
+    (D_a, X_a, O_a), (D_b, X_b, O_b) = ops
+    X_a, X_b = axiomatic._unit(X_a, X_b)
+    O_a, O_b = axiomatic._unit(O_a, O_b)
+
+    def terms(p2p_ab):  # C_ba = Phi_a^+ Pi_ab Phi_b
+        C = (s_a.evecs[:, :k0] * s_a.mass[:, None]).T @ s_b.evecs[p2p_ab, :k0]
+        rel = lambda P, Q: np.linalg.norm(np.matmul(C[None], P) - np.matmul(Q, C[None])) / np.linalg.norm(Q)
+        return np.linalg.norm(C @ D_b - D_a) / np.linalg.norm(D_a), rel(X_b, X_a), rel(O_b, O_a)
+
+    true, flipped = terms(np.arange(len(a.vertices))), terms(mirror)
+    assert flipped[0] < 2 * true[0] and flipped[1] < 2 * true[1]   # descriptors: about alike
+    assert flipped[2] > 2 * true[2]                                 # orientation: far apart
+
+
+def test_gradient_matches_finite_differences(humans):
+    a, b = humans
+    s_a, s_b = axiomatic.spectral_data(a), axiomatic.spectral_data(b)
+    k0 = 8
+    parts = []
+    for s in (s_a, s_b):
+        d = axiomatic.descriptors(s)
+        parts.append(axiomatic._operators(s, d, k0, True))
+    (D_a, X_a, O_a), (D_b, X_b, O_b) = parts
+    f = axiomatic.energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, s_a.evals, s_b.evals, (1.0, 0.1, 0.5, 0.5))
+    c = np.random.default_rng(0).normal(size=k0 * k0)
+    E, g = f(c)
+    d = np.random.default_rng(1).normal(size=k0 * k0)
+    h = 1e-6
+    fd = (f(c + h * d)[0] - f(c - h * d)[0]) / (2 * h)
+    assert abs(fd - g @ d) < 1e-5 * max(1.0, abs(fd))
+
+
+def test_point_cloud_falls_back_without_orientation(humans):
+    a, b = humans
+    import dataclasses
+
+    cloud = dataclasses.replace(b, faces=np.zeros((0, 3), dtype=np.int64))
+    p2p_ab, _, _, info = axiomatic.match_shapes(a, cloud, k_final=60)
+    assert not info["orientation"]
+    assert p2p_ab.shape == (len(a.vertices),)

@@ -1,0 +1,57 @@
+"""Confidence of a map (confidence.py): the true map of the CC0 example humans (one vertex order:
+the identity) against broken ones: a random permutation and the left/right mirrored map."""
+import os
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from fmatch_cli import confidence
+from fmatch_cli.preprocess import load_shape
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+EX = os.path.join(HERE, "..", "examples", "meshes")
+
+
+@pytest.fixture(scope="module")
+def humans(tmp_path_factory):
+    cache = str(tmp_path_factory.mktemp("cache"))
+    return [load_shape(os.path.join(EX, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
+
+
+def mirror_map(shape):
+    """The rest pose's left/right self-map: each vertex to the vertex nearest its mirror image."""
+    v = shape.vertices
+    return cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))[1]
+
+
+def residuals(a, b, p2p_ab, p2p_ba):
+    return confidence.residuals(a.vertices, a.faces, a.mass, a.evecs, b.vertices, b.faces, b.mass, b.evecs,
+                                p2p_ab, p2p_ba)
+
+
+def test_true_map_scores_above_broken_ones(humans):
+    a, b = humans
+    n = len(a.vertices)
+    ident = np.arange(n)
+    flip = mirror_map(a)                       # vertex i of rest -> the mirror of i on run (same order)
+    rand = np.random.default_rng(0).permutation(n)
+    good = residuals(a, b, ident, ident)
+    flipped = residuals(a, b, flip, flip)      # the mirror is its own inverse
+    random = residuals(a, b, rand, np.argsort(rand))
+    # the mirrored map is near-isometric: only the orientation residual sees it
+    assert flipped["orientation"] > 10 * good["orientation"] and flipped["orientation"] > 0.5
+    for name in ("orthogonality", "area"):
+        assert random[name] > 2 * good[name], name
+    s_good, s_flip, s_rand = (confidence.score(r) for r in (good, flipped, random))
+    assert s_good > confidence.LOW_CONFIDENCE > max(s_flip, s_rand), (s_good, s_flip, s_rand)
+
+
+def test_missing_residuals_are_tolerated(humans):
+    a, b = humans
+    r = residuals(a, b, np.arange(len(a.vertices)), None)
+    assert r["bijectivity"] is None
+    cloud = confidence.residuals(a.vertices, np.zeros((0, 3), int), a.mass, a.evecs, b.vertices,
+                                 np.zeros((0, 3), int), b.mass, b.evecs, np.arange(len(a.vertices)))
+    assert cloud["orientation"] is None
+    assert 0.0 <= confidence.score(cloud) <= 1.0
