@@ -54,7 +54,8 @@ def faust_mixed(pairs, m):
 
 
 def fit(rows, l2: float = 1e-2):
-    """Logistic regression of 'error < GOOD_ERROR' on the residual features: (intercept, weights)."""
+    """Logistic regression of 'error < GOOD_ERROR' on the residual features, weights kept <= 0, with
+    a small L2 penalty on the standardised weights: (intercept, weights)."""
     from scipy.optimize import minimize
 
     X = np.array([confidence.features(r) for r in rows["residuals"]])
@@ -69,7 +70,9 @@ def fit(rows, l2: float = 1e-2):
         return (np.logaddexp(0, z) - y * z).mean() + l2 * (w[1:] ** 2).sum(), \
             np.concatenate([[g.mean()], Z.T @ g / len(y) + 2 * l2 * w[1:]])
 
-    w = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B").x
+    # weights <= 0: a larger residual never raises the confidence
+    bounds = [(None, None)] + [(None, 0.0)] * X.shape[1]
+    w = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B", bounds=bounds).x
     weights = w[1:] / sd
     return float(w[0] - (mu * weights).sum()), weights
 

@@ -193,3 +193,13 @@ def run_cli(*args):
 def cli_run():
     """The `run_cli` helper as a fixture."""
     return run_cli
+
+
+@pytest.fixture(scope="session")
+def example_spectra(tmp_path_factory):
+    """SpectralShape (k = 200) of the example humans rest and run01 (same vertex order: the ground
+    truth between them is the identity), preprocessed once into a temporary cache."""
+    from fmatch_cli.preprocess import load_shape
+
+    cache = str(tmp_path_factory.mktemp("spectra"))
+    return [load_shape(os.path.join(EXAMPLES, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]

@@ -1,6 +1,5 @@
 """The training-free path (axiomatic.py): the BCICP energy's solver and ZoomOut, on the CC0
 example humans, whose files share one vertex order (the ground truth is the identity)."""
-import os
 
 import numpy as np
 import pytest
@@ -9,17 +8,13 @@ import torch
 from fmatch_cli import axiomatic
 from fmatch_cli.maps import laplacian_fmap, zoomout
 from fmatch_cli.nn.diffusion_net import ShapeOps
-from fmatch_cli.preprocess import load_shape
 
 torch.set_num_threads(1)
-HERE = os.path.dirname(os.path.abspath(__file__))
-EX = os.path.join(HERE, "..", "examples", "meshes")
 
 
 @pytest.fixture(scope="module")
-def humans(tmp_path_factory):
-    cache = str(tmp_path_factory.mktemp("cache"))
-    return [load_shape(os.path.join(EX, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
+def humans(example_spectra):
+    return example_spectra
 
 
 def error(shape_b, p2p_ab):

@@ -1,22 +1,16 @@
 """Confidence of a map (confidence.py): the true map of the CC0 example humans (one vertex order:
 the identity) against broken ones: a random permutation and the left/right mirrored map."""
-import os
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from fmatch_cli import confidence
-from fmatch_cli.preprocess import load_shape
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-EX = os.path.join(HERE, "..", "examples", "meshes")
 
 
 @pytest.fixture(scope="module")
-def humans(tmp_path_factory):
-    cache = str(tmp_path_factory.mktemp("cache"))
-    return [load_shape(os.path.join(EX, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
+def humans(example_spectra):
+    return example_spectra
 
 
 def mirror_map(shape):

@@ -25,12 +25,12 @@ import numpy as np
 
 from .spectral import wks
 
-# chosen on 20 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
-K0 = 40            # size of the solved map
+# chosen on 10 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
+K0 = 30            # size of the solved map
 N_DESCR = 100      # WKS energies computed; every DESCR_STEP-th is kept
 DESCR_STEP = 5
 WKS_EIG = 50       # eigenpairs the descriptors are built from
-W_DESC, W_LAP, W_DCOMM, W_ORIENT = 1.0, 1e-2, 1e-1, 1e-1
+W_DESC, W_LAP, W_DCOMM, W_ORIENT = 1.0, 1e-2, 1e-1, 1.0
 LBFGS_ITERS = 300
 K_FINAL = 200      # ZoomOut's last size
 ZOOM_STEP = 5

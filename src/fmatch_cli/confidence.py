@@ -30,8 +30,8 @@ GOOD_ERROR = 5.0    # a map with a mean geodesic error x100 below this counts as
 # residual (no p2p_ba, a point cloud) takes the value a good map typically has
 FLOORS = dict(orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3)
 TYPICAL = dict(orthogonality=0.3, area=0.2, bijectivity=0.01, orientation=0.01)
-INTERCEPT = 0.0
-WEIGHTS = dict(orthogonality=-1.0, area=-1.0, bijectivity=-1.0, orientation=-1.0)
+INTERCEPT = -6.869  # fitted by bench/confidence.py --split val (docs/confidence.md)
+WEIGHTS = dict(orthogonality=-0.956, area=0.0, bijectivity=-0.445, orientation=-1.394)
 LOW_CONFIDENCE = 0.5  # fmatch match warns below this
 
 
