@@ -33,7 +33,7 @@ def test_beats_the_old_baseline(humans):
     a, b = humans
     p2p_ab, p2p_ba, C_ba, info = axiomatic.match_shapes(a, b)
     assert p2p_ab.shape == (len(a.vertices),) and p2p_ba.shape == (len(b.vertices),)
-    assert C_ba.shape == (200, 200) and info["orientation"]
+    assert C_ba.shape == (200, 200) and info["orientation_term"]
     new, old = error(b, p2p_ab), error(b, old_path(a, b))
     assert new < 0.5 * old, (new, old)
     assert error(a, p2p_ba) < 0.5 * old
@@ -87,5 +87,5 @@ def test_point_cloud_falls_back_without_orientation(humans):
 
     cloud = dataclasses.replace(b, faces=np.zeros((0, 3), dtype=np.int64))
     p2p_ab, _, _, info = axiomatic.match_shapes(a, cloud, k_final=60)
-    assert not info["orientation"]
+    assert not info["orientation_term"]
     assert p2p_ab.shape == (len(a.vertices),)

@@ -133,7 +133,7 @@ def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = K0, weights=None,
     f = energy_terms(k0, D_a / scale, D_b / scale, X_a, X_b, O_a, O_b, np.asarray(s_a.evals, np.float64),
                      np.asarray(s_b.evals, np.float64), weights if use_orient else weights[:3] + (0.0,))
     c, E, run = fmin_l_bfgs_b(f, initial_map(s_a, s_b, k0).ravel(), maxiter=iters)
-    info = dict(k0=k0, descriptors=int(desc_a.shape[1]), orientation=use_orient,
+    info = dict(k0=k0, descriptors=int(desc_a.shape[1]), orientation_term=use_orient,
                 lbfgs_iterations=int(run["nit"]), energy=float(E))
     return c.reshape(k0, k0), info
 
