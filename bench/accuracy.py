@@ -89,7 +89,8 @@ def run(matcher, pairs, label, progress=True):
     th, pck = pck_curve(allerr)
     return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)),
                 median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
-                per_pair=per_pair, confidence=conf, residuals=resid, spearman=spearman(conf, per_pair))
+                per_pair=per_pair, seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
+                spearman=spearman(conf, per_pair))
 
 
 def spearman(x, y) -> float | None:

@@ -88,6 +88,7 @@ def main():
     ap.add_argument("--groups", default=",".join(f"{d}:{m}" for d, m in GROUPS))
     ap.add_argument("--fit-only", action="store_true", help="val: refit from confidence_val.json")
     ap.add_argument("--no-markdown", action="store_true")
+    ap.add_argument("--markdown-only", action="store_true", help="test: rewrite the section from confidence.json")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -99,7 +100,7 @@ def main():
     out = os.path.join(HERE, "results", "confidence_val.json" if args.split == "val" else "confidence.json")
     results = json.load(open(out)) if os.path.exists(out) else {}
     cmd = "python bench/confidence.py " + " ".join(sys.argv[1:])
-    for group in ([] if args.fit_only else args.groups.split(",")):
+    for group in ([] if args.fit_only or args.markdown_only else args.groups.split(",")):
         ds, model = group.split(":")
         method = "zoomout" if model == "zoomout" else "network"
         if args.split == "val":
@@ -141,7 +142,10 @@ def markdown(results) -> str:
              "Spearman rank correlation between `fmatch match`'s confidence and the pair's true mean geodesic",
              "error (negative: the lower the confidence, the worse the map), and how many pairs the warning",
              f"(confidence below {confidence.LOW_CONFIDENCE}) flags among the good (error < {confidence.GOOD_ERROR}) and",
-             "the bad maps. Measured by:", ""]
+             "the bad maps. Each row is an evenly spaced subset of a test set's pairs (FAUST_r 190, SMAL_r",
+             "136), matched by the network without TTA; the weights and threshold were fixed before, on",
+             "validation pairs of training shapes (docs/confidence.md). The `--method zoomout` maps of all",
+             "test pairs are ranked in the Accuracy table's Spearman column. Measured by:", ""]
     lines += [f"    {c}" for c in dict.fromkeys(r["command"] for r in results.values())]
     lines += ["", f"Machine: {cpu_name()}.", "",
               "| dataset | model | TTA | pairs | mean error | Spearman | warned: good maps | warned: bad maps |",
@@ -152,6 +156,15 @@ def markdown(results) -> str:
         frac = lambda sel: f"{int((warn & sel).sum())} / {int(sel.sum())}"
         sp = "-" if r["spearman"] is None else f"{r['spearman']:.2f}"
         lines.append(f"| {r['dataset']} | {r['model']} | {r['tta']} | {r['pairs']} | {err.mean():.2f} | {sp} | "
+                     f"{frac(good)} | {frac(~good)} |")
+    if len(results) > 1:
+        from accuracy import spearman
+
+        err = np.concatenate([r["error"] for r in results.values()])
+        conf = np.concatenate([r["confidence"] for r in results.values()])
+        good, warn = err < confidence.GOOD_ERROR, conf < confidence.LOW_CONFIDENCE
+        frac = lambda sel: f"{int((warn & sel).sum())} / {int(sel.sum())}"
+        lines.append(f"| all rows | | | {len(err)} | {err.mean():.2f} | {spearman(list(conf), list(err)):.2f} | "
                      f"{frac(good)} | {frac(~good)} |")
     return "\n".join(lines) + "\n"
 
