@@ -32,6 +32,8 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 
 PAPER = {"faust": 1.5, "smal": 3.6, "shrec_cuts": 2.3, "shrec_holes": 6.9}
 PAPER_ZOOMOUT = {"faust": 6.1, "smal": 38.4}
+ZOOMOUT_ROW = "fmatch --method zoomout (no training)"
+RETIRED_ROWS = ("zoomout baseline (WKS + ZoomOut)",)  # replaced by ZOOMOUT_ROW
 
 
 def dataset_pairs(data, name):
@@ -76,7 +78,9 @@ def ground_truth(mesh_a, path_b, gt_a, gt_b):
 
 
 def run(matcher, pairs, label, progress=True):
-    geo, errs, secs, per_pair, steps, scopes, first = {}, [], [], [], [], [], []
+    """Match every pair; the row: mean error, AUC, median seconds, per-pair errors, TTA steps,
+    and each pair's confidence and residuals with their Spearman rank correlation to the error."""
+    geo, errs, secs, per_pair, steps, scopes, first, conf, resid = {}, [], [], [], [], [], [], [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
@@ -91,15 +95,28 @@ def run(matcher, pairs, label, progress=True):
         e = geodesic_errors(None, None, res.p2p_ab, gta, gtb, geo=geo[b])
         errs.append(e)
         per_pair.append(float(e.mean() * 100))
+        conf.append(res.info["confidence"])
+        resid.append(res.info["residuals"])
         if progress:
             print(f"  [{label}] {n + 1}/{len(pairs)} {os.path.basename(a)} -> {os.path.basename(b)}: "
-                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s, TTA {steps[-1]} {scopes[-1]})", flush=True)
+                  f"{per_pair[-1]:.2f} ({secs[-1]:.1f} s, TTA {steps[-1]} {scopes[-1]}, "
+                  f"confidence {conf[-1]:.2f})", flush=True)
     allerr = np.concatenate(errs)
     th, pck = pck_curve(allerr)
-    return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)),
+    return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)), cpu=cpu_name(),
                 median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
                 mean_tta_steps=float(np.mean(steps)), tta_scopes={s: scopes.count(s) for s in set(scopes)},
-                per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first)
+                per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first, seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
+                spearman=spearman(conf, per_pair))
+
+
+def spearman(x, y) -> float | None:
+    """Spearman rank correlation of two lists (None under 3 values or when one is constant)."""
+    from scipy.stats import spearmanr
+
+    if len(x) < 3 or len(set(x)) < 2 or len(set(y)) < 2:
+        return None
+    return float(spearmanr(x, y).statistic)
 
 
 def _orig_verts(mesh):
@@ -136,15 +153,20 @@ def write_markdown(results):
     measured = [r["command"] for rows in results.values() for r in rows.values() if "quoted" not in r]
     lines += [f"    {c}" for c in dict.fromkeys(measured)]
     lines += ["",
-             f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", "",
-             "| dataset | method | pairs | error x100 | AUC | s / pair |", "|---|---|---|---|---|---|"]
+             "Seconds are wall time with one torch thread on the CPU in the row's last column, often",
+             "a machine shared with other jobs: compare them within one CPU only.", "",
+             "The Spearman column is the rank correlation between each pair's confidence and its error",
+             "(negative: lower confidence, larger error; docs/confidence.md).", "",
+             "| dataset | method | pairs | error x100 | AUC | s / pair | Spearman | CPU |",
+             "|---|---|---|---|---|---|---|---|"]
     for ds, rows in results.items():
         for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first
             if "quoted" in r:
-                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - |")
+                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - | - | - |")
             else:
+                sp = "-" if r.get("spearman") is None else f"{r['spearman']:.2f}"
                 lines.append(f"| {ds} | {method} | {r['pairs']} | {r['error']:.2f} | {r['auc']:.3f} | "
-                             f"{r['median_seconds']:.2f} |")
+                             f"{r['median_seconds']:.2f} | {sp} | {r.get('cpu', '-')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -169,6 +191,9 @@ def _store(res_path, ds, rows) -> dict:
         with open(res_path) as fh:
             results = json.load(fh)
     results.setdefault(ds, {}).update(rows)
+    if ZOOMOUT_ROW in rows:
+        for name in RETIRED_ROWS:
+            results[ds].pop(name, None)
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     tmp = f"{res_path}.{os.getpid()}.tmp"
     with open(tmp, "w") as fh:
@@ -228,7 +253,11 @@ def main():
 
     cache = args.cache_dir or default_cache_dir()
     methods = set(() if args.markdown_only else args.methods.split(","))
-    cmd = "python bench/accuracy.py " + " ".join(sys.argv[1:])
+    argv = sys.argv[1:]  # the command each row records; the cache folder does not change a result
+    if "--cache-dir" in argv:
+        i = argv.index("--cache-dir")
+        argv = argv[:i] + argv[i + 2:]
+    cmd = "python bench/accuracy.py " + " ".join(argv)
     res_path = os.path.join(HERE, "results", "validation.json" if args.val else "accuracy.json")
     results = {}
     if os.path.exists(res_path):
@@ -259,7 +288,7 @@ def main():
             rows[label] = dict(
                 run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
-            rows["zoomout baseline (WKS + ZoomOut)"] = dict(
+            rows[ZOOMOUT_ROW] = dict(
                 run(Matcher(method="zoomout", cache_dir=cache), subset(pairs, args.zoomout_pairs), "zoomout"),
                 command=cmd)
         if ds in PAPER and not args.val:

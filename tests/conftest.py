@@ -253,3 +253,12 @@ def run_cli(*args):
         warnings.showwarning = old
     return code, out.getvalue(), err.getvalue()
 
+
+@pytest.fixture(scope="session")
+def example_spectra(tmp_path_factory):
+    """SpectralShape (k = 200) of the example humans rest and run01 (same vertex order: the ground
+    truth between them is the identity), preprocessed once into a temporary cache."""
+    from fmatch_cli.preprocess import load_shape
+
+    cache = str(tmp_path_factory.mktemp("spectra"))
+    return [load_shape(os.path.join(EXAMPLES, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
