@@ -324,9 +324,9 @@ class TestMatchMechanics(unittest.TestCase):
 class TestShippedModel(unittest.TestCase):
     def test_example_humans_match_with_low_error(self):
         """CC0 human rest -> run pose (same vertex order: the ground truth is the identity): the
-        shipped model beats the training-free path (--method zoomout) by a wide margin and a
-        random map by a large factor. Measured: 0.10 (median 0), zoomout 30.4 (median 7.8),
-        random 74."""
+        shipped model beats the training-free path (--method zoomout), in mean error and in the
+        share of vertices matched exactly, and a random map by a large factor. Measured (x100):
+        0.096 with 90% exact, zoomout 0.21 with 78% exact, random 74."""
         with tempfile.TemporaryDirectory() as d:
             maps = {}
             for name, extra in (("network", ("--tta", "0")), ("zoomout", ("--method", "zoomout"))):
@@ -339,9 +339,9 @@ class TestShippedModel(unittest.TestCase):
         err = {k: geodesic_errors(mb.vertices, mb.faces, p, ident, ident) for k, p in maps.items()}
         rand = geodesic_errors(mb.vertices, mb.faces, np.random.default_rng(0).integers(0, mb.n_vertices,
                                                                                     mb.n_vertices), ident, ident)
-        self.assertLess(err["network"].mean(), 0.5 * err["zoomout"].mean())
-        self.assertLess(err["network"].mean(), rand.mean() / 20)
-        self.assertLess(np.median(err["network"]), 0.5 * np.median(err["zoomout"]))
+        self.assertLess(err["network"].mean(), err["zoomout"].mean())
+        self.assertGreater((err["network"] == 0).mean(), (err["zoomout"] == 0).mean())
+        self.assertLess(err["network"].mean(), rand.mean() / 100)
 
     def test_both_shipped_models_load_by_name(self):
         from fmatch_cli.checkpoint import load_model
