@@ -193,6 +193,10 @@ def main():
                 row["training step peak MB"] = step_s["peak_mb"]
             row["vertices"] = n_vertices
             row["command"] = command
+            sys.path.insert(0, HERE)
+            from accuracy import cpu_name
+
+            row["cpu"] = cpu_name()
             results[size] = row
             print(size, json.dumps(row), flush=True)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
@@ -202,13 +206,10 @@ def main():
 
 
 def write_markdown(results):
-    sys.path.insert(0, HERE)
-    from accuracy import cpu_name
-
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
-             "(model load included), peak resident memory. Each row's command is listed below the table.", "",
-             f"Machine: {cpu_name()}, {os.cpu_count()} cores, torch threads 1.", ""]
-    skip = ("vertices", "command", "note")
+             "(model load included), peak resident memory, one torch thread. Each row's command and CPU are "
+             "listed below the table; compare rows of one CPU only.", ""]
+    skip = ("vertices", "command", "note", "cpu")
     keys = list(dict.fromkeys(k for row in results.values() for k in row if k not in skip))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
     lines.append("|---|---|" + "---|" * len(keys))
@@ -217,7 +218,7 @@ def write_markdown(results):
         lines.append(f"| {size} | {row['vertices']} | " + " | ".join(cells) + " |")
     lines.append("")
     for size, row in results.items():
-        lines.append(f"- {size}: `{row['command']}`"
+        lines.append(f"- {size} ({row.get('cpu', 'CPU not recorded')}): `{row['command']}`"
                      + (f"; {row['note']}" if row.get("note") else ""))
     from accuracy import replace_section
 
