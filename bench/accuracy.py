@@ -80,7 +80,7 @@ def ground_truth(mesh_a, path_b, gt_a, gt_b):
 def run(matcher, pairs, label, progress=True):
     """Match every pair; the row: mean error, AUC, median seconds, per-pair errors, TTA steps,
     and each pair's confidence and residuals with their Spearman rank correlation to the error."""
-    geo, errs, secs, per_pair, steps, scopes, first, conf, resid = {}, [], [], [], [], [], [], [], []
+    geo, errs, secs, per_pair, steps, scopes, first, conf, resid, chosen = {}, [], [], [], [], [], [], [], [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
@@ -88,6 +88,7 @@ def run(matcher, pairs, label, progress=True):
         steps.append(res.info.get("tta_steps", 0))
         scopes.append(res.info.get("tta_scope") or "-")
         first.append(res.info.get("tta_loss_first"))
+        chosen.append(res.info.get("model", "-"))
         gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
         if b not in geo:
             mb = load_mesh(b)
@@ -106,6 +107,7 @@ def run(matcher, pairs, label, progress=True):
     return dict(pairs=len(pairs), error=float(np.mean(per_pair)), auc=float(auc(th, pck)), cpu=cpu_name(),
                 median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
                 mean_tta_steps=float(np.mean(steps)), tta_scopes={s: scopes.count(s) for s in set(scopes)},
+                models={m: chosen.count(m) for m in set(chosen)},
                 per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first, seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
                 spearman=spearman(conf, per_pair))
 
