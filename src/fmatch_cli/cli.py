@@ -368,7 +368,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
         both = True
     given = _given_options(click.get_current_context())
     if method == "zoomout":
-        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight") if o in given]
+        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--refine", "--one-way",
+                                    "--nearest") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
