@@ -38,8 +38,7 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 def plane_cut(verts, faces, rng, keep=(0.5, 0.8)):
     """(kept vertex indices (m,), faces (f, 3) into them): the largest piece on one side of a
     random plane through the shape, holding a fraction of the area within `keep`."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    from fmatch_cli.mesh import components
 
     areas = vertex_areas(verts, faces)
     while True:
@@ -48,9 +47,7 @@ def plane_cut(verts, faces, rng, keep=(0.5, 0.8)):
         side = height < np.quantile(height, rng.uniform(*keep))
         f = faces[side[faces].all(axis=1)]
         n = len(verts)
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-        _, label = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), (n, n)),
-                                        directed=False)
+        _, label = components(n, np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]))
         used = np.zeros(n, bool)
         used[f.ravel()] = True
         big = np.argmax(np.bincount(label[used], weights=areas[used]))

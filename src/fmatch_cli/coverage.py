@@ -47,14 +47,10 @@ def _radius(verts_b, faces_b, hits) -> float:
 
 
 def _drop_small_pieces(mask, faces_b, areas, min_piece):
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    from .mesh import components
 
     inside = faces_b[mask[faces_b].all(axis=1)]
-    n = len(mask)
-    e = np.concatenate([inside[:, [0, 1]], inside[:, [1, 2]]])
-    g = sp.coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, label = connected_components(g, directed=False)
+    _, label = components(len(mask), np.concatenate([inside[:, [0, 1]], inside[:, [1, 2]]]))
     piece_area = np.bincount(label[mask], weights=areas[mask], minlength=label.max() + 1)
     keep = piece_area >= min_piece * areas[mask].sum()
     return mask & keep[label]
