@@ -56,6 +56,12 @@ def reference_weights(files, cache, config, pairs_per_step):
     return model.state_dict()
 
 
+# Adam scales each weight's step to about the learning rate (1e-3) whatever its gradient, so a
+# weight whose gradient is near 0 moves by rounding noise of the two processes' other summation
+# order (seen up to 3e-5 on AVX2 CPUs); a gradient that is not averaged moves weights by ~1e-3.
+TOL = 2e-4
+
+
 def max_difference(a, b):
     """Largest weight difference, leaving out the diagonal of each A_im: its gradient is exactly
     0 (gx * -A_im gy + gy * A_im gx cancels per channel), so what Adam steps there is rounding
@@ -92,14 +98,14 @@ def test_two_processes_average_the_gradients_stop_on_ctrl_c_and_resume_with_anot
     assert st["step"] == steps[-1] >= 3 and steps == list(range(3, st["step"] + 1))  # each step once
     n2 = st["step"] - 2
     ref = reference_weights(files, cache, cfg(6), [1, 1] + [2] * n2)
-    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
+    assert max_difference(read_checkpoint(out)["model"], ref) < TOL
     res = run_single(TrainJob(files, cfg(st["step"] + 2), out, cache_dir=cache, resume=True), log=quiet)
     assert res["step"] == st["step"] + 2
     ref = reference_weights(files, cache, cfg(6), [1, 1] + [2] * n2 + [1, 1])
-    assert max_difference(read_checkpoint(out)["model"], ref) < 1e-6
+    assert max_difference(read_checkpoint(out)["model"], ref) < TOL
     ref_model = FMatchModel(**cfg(6).model)
     ref_model.load_state_dict(ref)
-    assert res["learned"] == pytest.approx(ref_model.learned(), abs=1e-6)
+    assert res["learned"] == pytest.approx(ref_model.learned(), rel=1e-4)
 
 
 def _rank_pids(parent: int) -> list[int]:
