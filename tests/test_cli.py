@@ -103,6 +103,15 @@ def test_init_with_resume_is_a_warning_and_val_every_needs_val_pairs(dataset, tm
     assert all(torch.equal(before[k], after[k]) for k in before)  # resumed at its end: unchanged
     code, _, err = _train(dataset, tmp_path / "v.pt", cache, "--val-every", 5)
     assert code == 2 and "--val-pairs" in err
+    code, _, err = _train(dataset, tmp_path / "p.pt", cache, "--pose", "so3")
+    assert code == 2 and "--pose needs --input xyz" in " ".join(err.split())
+
+
+def test_xyz_training_records_the_pose(dataset, tmp_path):
+    out = tmp_path / "xyz.pt"
+    code, _, err = _train(dataset, out, tmp_path / "cache", "--input", "xyz")
+    assert code == 0, err
+    assert read_checkpoint(str(out))["config"]["model"]["rotation"] == "canonical"
 
 
 @pytest.mark.data

@@ -198,7 +198,10 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the weights and of the pair order.")
 @click.option("--input", "input_type", type=click.Choice(["wks", "xyz"]), default="wks", show_default=True,
               help="Network input: wave kernel signature (rigid- and pose-invariant) or coordinates "
-                   "(with random rotation and scaling).")
+                   "(with random rotation, scaling and noise; see --pose).")
+@click.option("--pose", "pose", type=click.Choice(["canonical", "so3"]), default="canonical", show_default=True,
+              help="With --input xyz: each shape in its principal-axis frame (training shapes upright, +y up; "
+                   "match picks each shape's axis signs), jittered by small rotations; or any rotation.")
 @click.option("--k", "k", default=200, show_default=True, type=click.IntRange(8, 2000),
               help="Laplace-Beltrami eigenfunctions of each shape (functional map size).")
 @click.option("--lr", default=1e-3, show_default=True, type=float,
@@ -225,7 +228,7 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
               help="Run the network's linear layers in bfloat16 autocast (CPUs with AVX-512-bf16 or AMX, "
                    "CUDA devices with bf16); see docs/training.md.")
 @common_options()
-def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample, w_bij, w_orth, w_couple,
+def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, sample, w_bij, w_orth, w_couple,
           w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
@@ -241,6 +244,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
     torch.set_num_threads(1)
     from .io_maps import check_writable
 
+    if input_type != "xyz" and "--pose" in _given_options(click.get_current_context()):
+        raise click.UsageError("--pose needs --input xyz (WKS input does not depend on rotations)")
     if val_pairs is None and "--val-every" in _given_options(click.get_current_context()):
         raise click.UsageError("--val-every needs --val-pairs")
     if bf16 and not bf16_supported(select_device(device)):
@@ -259,7 +264,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, k, lr, sample
     cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
-                      checkpoint_every=checkpoint_every, bf16=bf16)
+                      checkpoint_every=checkpoint_every, bf16=bf16,
+                      model=dict(rotation=pose) if input_type == "xyz" else {})
     con = _console()
     if resume and not os.path.exists(out):
         _console().print(f"--resume: {out} does not exist yet, so this is a new run")

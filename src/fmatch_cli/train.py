@@ -15,6 +15,7 @@ from .losses import DEFAULT_WEIGHTS, pair_loss, sample_shape
 from .mesh import find_meshes
 from .nn.diffusion_net import ShapeOps
 from .nn.model import FMatchModel
+from .pose import posed, training_frame, uses_pose
 from .preprocess import load_shape
 
 
@@ -143,6 +144,8 @@ class Validator:
         errs = []
         with torch.no_grad():
             for (ma, oa), (mb, ob), ga, gb, geo in self.items:
+                if uses_pose(model):  # validation shapes are training shapes: upright
+                    oa, ob = (posed(o, training_frame(o.xyz, o.mass)) for o in (oa, ob))
                 p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces, faces_a=ma.faces)[0]
                 p2p = to_original(p2p.cpu().numpy(), ma, mb)
                 errs.append(float(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100))
@@ -176,6 +179,8 @@ class Trainer:
             self.ops.append(ShapeOps.from_shape(shape, self.device))
         torch.manual_seed(cfg.seed)  # before the model: its initial weights depend on the seed only
         self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
+        if uses_pose(self.model):  # each training shape in its upright principal-axis frame
+            self.ops = [posed(o, training_frame(o.xyz, o.mass)) for o in self.ops]
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
         self.rng = np.random.default_rng(cfg.seed)  # the pair stream

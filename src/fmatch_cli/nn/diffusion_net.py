@@ -6,6 +6,7 @@ Operators come from one `SpectralShape` through `ShapeOps` (torch tensors).
 from __future__ import annotations
 
 import contextlib
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -134,12 +135,15 @@ class DiffusionNet(nn.Module):
     takes them as they are, and soft maps L2-normalise them per vertex first."""
 
     def __init__(self, c_in: int = 128, c_out: int = 256, width: int = 128, n_blocks: int = 4,
-                 k_eig: int = 128, input_type: str = "wks"):
+                 k_eig: int = 128, input_type: str = "wks", rotation: str = "so3"):
         super().__init__()
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, not {rotation!r}")
         self.config = dict(c_in=c_in, c_out=c_out, width=width, n_blocks=n_blocks, k_eig=k_eig,
-                           input_type=input_type)
+                           input_type=input_type, rotation=rotation)
         self.k_eig = k_eig
         self.input_type = input_type
+        self.rotation = rotation
         self.first = nn.Linear(c_in, width)
         self.blocks = nn.ModuleList(DiffusionNetBlock(width) for _ in range(n_blocks))
         self.last = nn.Linear(width, c_out)
@@ -149,7 +153,7 @@ class DiffusionNet(nn.Module):
             return ops.wks
         xyz = ops.xyz
         if augment:
-            xyz = random_rotate_scale(xyz)
+            xyz = random_rotate_scale(xyz) if self.rotation == "so3" else random_pose_jitter(xyz)
         return xyz
 
     def forward(self, ops: ShapeOps, augment: bool = False) -> torch.Tensor:
@@ -167,6 +171,31 @@ class DiffusionNet(nn.Module):
         for block in self.blocks[start:]:
             x = block(x, ops, self.k_eig)
         return self.last(x)
+
+
+ROTATIONS = ("so3", "canonical")  # xyz input: any rotation, or the canonical pose (pose.py)
+
+
+def _axis_rotation(axis: int, t: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(t), torch.sin(t)
+    R = torch.eye(3, device=t.device, dtype=t.dtype)
+    i, j = [a for a in range(3) if a != axis]
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def random_pose_jitter(xyz: torch.Tensor, turn: float = math.radians(30), tilt: float = math.radians(10),
+                       scale_range=(0.9, 1.1), noise_std: float = 0.01, noise_clip: float = 0.05) -> torch.Tensor:
+    """(n, 3) points of a shape in its canonical pose, turned about the up axis (y) by up to
+    `turn` and tilted about x and z by up to `tilt` (uniform angles, radians), scaled per
+    axis by factors in scale_range, plus Gaussian noise (std noise_std, clipped at noise_clip):
+    what the principal-axis frame of another pose or another animal may differ by."""
+    dev = xyz.device
+    angle = lambda m: (torch.rand((), device=dev) * 2 - 1) * m
+    R = _axis_rotation(1, angle(turn)) @ _axis_rotation(0, angle(tilt)) @ _axis_rotation(2, angle(tilt))
+    scale = torch.empty(3, device=dev).uniform_(*scale_range)
+    noise = (torch.randn_like(xyz) * noise_std).clamp_(-noise_clip, noise_clip)
+    return (xyz @ R.T) * scale + noise
 
 
 def random_rotate_scale(xyz: torch.Tensor, scale_range=(0.9, 1.1)) -> torch.Tensor:

@@ -12,13 +12,14 @@ class FMatchModel(nn.Module):
     """features(ops) -> F (n, c);  fmaps(F_x, F_y, ops_x, ops_y) -> (C_xy, C_yx), each (k, k)."""
 
     def __init__(self, input_type: str = "wks", c_out: int = 256, width: int = 128, n_blocks: int = 4,
-                 k_eig: int = 128, lambda_init: float = 100.0, gamma_init: float = 0.5):
+                 k_eig: int = 128, lambda_init: float = 100.0, gamma_init: float = 0.5,
+                 rotation: str = "so3"):
         super().__init__()
         c_in = 128 if input_type == "wks" else 3
         self.config = dict(input_type=input_type, c_out=c_out, width=width, n_blocks=n_blocks,
-                           k_eig=k_eig, lambda_init=lambda_init, gamma_init=gamma_init)
+                           k_eig=k_eig, lambda_init=lambda_init, gamma_init=gamma_init, rotation=rotation)
         self.net = DiffusionNet(c_in=c_in, c_out=c_out, width=width, n_blocks=n_blocks, k_eig=k_eig,
-                                input_type=input_type)
+                                input_type=input_type, rotation=rotation)
         self.solver = RegularizedFMSolver(lambda_init, gamma_init)
 
     def features(self, ops: ShapeOps, augment: bool = False) -> torch.Tensor:

@@ -1,0 +1,72 @@
+"""Canonical pose for coordinate-input models: each shape in its own principal-axis frame.
+
+A model trained with ``--input xyz --pose canonical`` never sees a file's axes. Each shape's
+unit-area coordinates are expressed in the frame of its area-weighted principal axes,
+``c = xyz @ R`` with R = [e_0, e_1, e_0 x e_1] (columns): the largest axis e_0 (for a
+four-legged animal, head to tail) becomes x, the second e_1 (up) becomes y. The frame is
+rotation-equivariant; only the signs of e_0 and e_1 are undetermined, so each shape has four
+candidate frames (all proper rotations). Training takes, for each training shape, the
+candidate nearest its file's own frame (training data is upright with +y up); matching
+takes, for each pair, the candidates of A and B whose pair loss (model_choice) is lowest.
+"""
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+SIGNS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))  # (e_0, e_1) of the four frames
+
+
+def principal_frames(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """(4, 3, 3) proper rotations R (columns e_0, e_1, e_2): the principal-axis frames of the
+    (n, 3) points with vertex weights mass (n,), one per sign choice of e_0, e_1 (SIGNS)."""
+    w = (mass / mass.sum()).double()
+    x = xyz.double()
+    x = x - (w[:, None] * x).sum(0)
+    cov = (w[:, None] * x).T @ x
+    _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues
+    e0, e1 = vecs[:, 2], vecs[:, 1]
+    frames = []
+    for s0, s1 in SIGNS:
+        a, b = s0 * e0, s1 * e1
+        frames.append(torch.stack([a, b, torch.linalg.cross(a, b)], dim=1))
+    return torch.stack(frames).to(xyz.dtype)
+
+
+def training_frame(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """(3, 3) the principal frame nearest the identity (largest trace): the candidate that
+    keeps an upright training shape upright."""
+    frames = principal_frames(xyz, mass)
+    return frames[int(torch.argmax(frames.diagonal(dim1=1, dim2=2).sum(1)))]
+
+
+def posed(ops, R: torch.Tensor):
+    """A view of ShapeOps `ops` whose coordinates are ops.xyz @ R (the other operators shared)."""
+    import copy
+
+    out = copy.copy(ops)  # shallow: the spectral tensors are shared, not copied
+    out.xyz = (ops.xyz @ R.to(ops.xyz)).contiguous()
+    return out
+
+
+def uses_pose(model) -> bool:
+    """Whether the model's input is coordinates in the canonical pose."""
+    return model.config.get("input_type") == "xyz" and model.config.get("rotation") == "canonical"
+
+
+@torch.no_grad()
+def best_pose(model, ops_a, ops_b, loss_fn) -> tuple:
+    """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (SIGNS) whose
+    loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 4 + 4 feature passes, 16 losses."""
+    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass)]
+    cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass)]
+    F_a = [model.features(o) for o in cand_a]
+    F_b = [model.features(o) for o in cand_b]
+    best = None
+    for i, j in itertools.product(range(4), range(4)):
+        loss = float(loss_fn(model, F_a[i], F_b[j], cand_a[i], cand_b[j]))
+        if best is None or loss < best[0]:
+            best = (loss, i, j)
+    loss, i, j = best
+    return cand_a[i], cand_b[j], loss, (i, j)

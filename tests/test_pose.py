@@ -1,0 +1,128 @@
+"""pose: principal-axis frames of coordinate-input models, and matching that does not depend
+on a file's axes with such a model."""
+import math
+import os
+
+import numpy as np
+import torch
+
+from fmatch_cli.checkpoint import save_checkpoint
+from fmatch_cli.match import Matcher
+from fmatch_cli.mesh import load_mesh
+from fmatch_cli.nn.diffusion_net import random_pose_jitter
+from fmatch_cli.nn.model import FMatchModel
+from fmatch_cli.pose import SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
+
+from conftest import EXAMPLES, write_mesh
+from test_invariance import random_rotation
+
+torch.set_num_threads(1)
+
+
+def ellipsoid_points(n=2000, axes=(3.0, 2.0, 1.0), seed=0):
+    """(n, 3) points on an ellipsoid with semi-axes along x, y, z, and equal weights."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.randn(n, 3, generator=g)
+    p = p / p.norm(dim=1, keepdim=True) * torch.tensor(axes)
+    return p, torch.ones(n)
+
+
+def test_frames_are_the_four_proper_rotations_of_the_principal_axes():
+    xyz, mass = ellipsoid_points()
+    frames = principal_frames(xyz, mass)
+    assert frames.shape == (4, 3, 3)
+    for R in frames:
+        assert torch.allclose(R.T @ R, torch.eye(3), atol=1e-5)
+        assert abs(float(torch.det(R)) - 1) < 1e-5
+        assert abs(float(R[0, 0])) > 0.99 and abs(float(R[1, 1])) > 0.99  # x longest, y second
+    signs = sorted((round(float(R[0, 0])), round(float(R[1, 1]))) for R in frames)
+    assert signs == sorted(SIGNS)
+
+
+def test_training_frame_keeps_an_upright_shape_as_it_is():
+    xyz, mass = ellipsoid_points()
+    assert torch.allclose(training_frame(xyz, mass), torch.eye(3), atol=0.05)  # 2000 random points
+    turned = xyz @ torch.tensor([[-1.0, 0, 0], [0, 1, 0], [0, 0, -1]])  # turned 180 degrees about y
+    R = training_frame(turned, mass)
+    assert float(R[1, 1]) > 0.99  # up stays up; the longest axis keeps the file's +x
+    assert float(R[0, 0]) > 0.99
+
+
+def test_frames_follow_a_rotation_of_the_shape():
+    xyz, mass = ellipsoid_points()
+    rot = torch.as_tensor(random_rotation(np.random.default_rng(3)), dtype=torch.float32)
+    canon = {tuple(np.round((xyz @ R).numpy()[:5].ravel(), 3)) for R in principal_frames(xyz, mass)}
+    moved = xyz @ rot.T
+    canon_moved = {tuple(np.round((moved @ R).numpy()[:5].ravel(), 3)) for R in principal_frames(moved, mass)}
+    assert canon == canon_moved  # the same four canonical coordinate sets, whatever the file's axes
+
+
+def test_best_pose_picks_the_pair_of_frames_with_the_lowest_loss():
+    xyz, mass = ellipsoid_points()
+
+    class Ops:  # what best_pose and posed use of ShapeOps
+        def __init__(self, xyz):
+            self.xyz, self.mass = xyz, mass
+
+    class Model:
+        def features(self, ops):
+            return ops.xyz
+
+    frames = principal_frames(xyz, mass)
+
+    def loss_fn(model, F_a, F_b, o_a, o_b):  # lowest for A in frame 3 and B in frame 1
+        return (F_a - xyz @ frames[3]).abs().mean() + (F_b - xyz @ frames[1]).abs().mean()
+
+    o_a, o_b, loss, pose = best_pose(Model(), Ops(xyz), Ops(xyz), loss_fn)
+    assert pose == (3, 1) and loss < 1e-5
+    assert torch.allclose(o_a.xyz, xyz @ frames[3]) and torch.allclose(o_b.xyz, xyz @ frames[1])
+
+
+def test_posed_shares_the_operators_and_moves_only_the_coordinates():
+    xyz, mass = ellipsoid_points()
+
+    class Ops:
+        pass
+
+    ops = Ops()
+    ops.xyz, ops.mass = xyz, mass
+    R = principal_frames(xyz, mass)[1]
+    out = posed(ops, R)
+    assert out.mass is ops.mass and ops.xyz is xyz
+    assert torch.allclose(out.xyz, xyz @ R)
+
+
+def test_jitter_is_a_small_rotation_and_scaling():
+    xyz, _ = ellipsoid_points()
+    torch.manual_seed(0)
+    for _ in range(20):
+        out = random_pose_jitter(xyz, noise_std=0.0)
+        M = torch.linalg.lstsq(xyz, out).solution  # out = xyz @ M, M = R^T diag(s)
+        s = M.norm(dim=0)
+        assert ((s > 0.9 - 1e-4) & (s < 1.1 + 1e-4)).all()
+        R = (M / s).T
+        up_tilt = math.degrees(math.acos(min(1.0, float(R[1, 1]))))
+        assert up_tilt <= 10 * math.sqrt(2) + 0.5  # tilts of up to 10 degrees about x and z
+    noisy = random_pose_jitter(xyz, turn=0.0, tilt=0.0, scale_range=(1.0, 1.0))
+    assert 0 < float((noisy - xyz).abs().max()) <= 0.05 + 1e-6  # noise clipped at 0.05
+
+
+def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
+    """An (untrained) canonical-pose xyz model: the pair rotated at random, scaled and moved is
+    matched exactly as the pair as stored, and the frames chosen are reported."""
+    torch.manual_seed(0)
+    model = FMatchModel(input_type="xyz", rotation="canonical", width=16, n_blocks=1, c_out=16, k_eig=16)
+    assert uses_pose(model)
+    path = str(tmp_path / "xyz.pt")
+    save_checkpoint(path, model, 30)
+    a, b = (os.path.join(EXAMPLES, f"human_{n}_3k.obj") for n in ("rest", "run01"))
+    mesh_a, mesh_b = load_mesh(a), load_mesh(b)
+    rng = np.random.default_rng(11)
+    rot_a, rot_b = tmp_path / "a.obj", tmp_path / "b.obj"
+    write_mesh(rot_a, mesh_a.vertices @ random_rotation(rng).T * 2.0 + 1.0, mesh_a.faces)
+    write_mesh(rot_b, mesh_b.vertices @ random_rotation(rng).T * 0.5 - 3.0, mesh_b.faces)
+    matcher = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0)
+    plain, rotated = matcher.match(a, b), matcher.match(str(rot_a), str(rot_b))
+    for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
+        assert tuple(res.info["pose"]["a"]) in SIGNS and tuple(res.info["pose"]["b"]) in SIGNS
+    assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
