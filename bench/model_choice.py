@@ -26,7 +26,7 @@ sys.path.insert(0, HERE)
 
 from accuracy import dataset_pairs, subset  # noqa: E402
 from fmatch_cli.losses import partial_diag  # noqa: E402
-from fmatch_cli.match import Matcher, looks_partial, mesh_area  # noqa: E402
+from fmatch_cli.match import Matcher, looks_partial  # noqa: E402
 
 HUMANS = ("david", "michael", "victoria")
 
@@ -54,9 +54,9 @@ def choices(matcher, pairs, label):
     rows = []
     for n, (a, b) in enumerate(pairs):
         t = time.perf_counter()
-        mesh_a, ops_a = matcher._shape(a)
-        mesh_b, ops_b = matcher._shape(b)
-        ratio = mesh_area(mesh_a) / mesh_area(mesh_b)
+        mesh_a, _, ops_a, area_a = matcher._shape(a)
+        mesh_b, _, ops_b, area_b = matcher._shape(b)
+        ratio = area_a / area_b
         diag = partial_diag(matcher.k, ratio) if looks_partial(mesh_a, ratio) else None
         t0 = time.perf_counter()
         from fmatch_cli.model_choice import choose_model
