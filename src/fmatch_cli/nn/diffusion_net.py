@@ -184,11 +184,13 @@ def _axis_rotation(axis: int, t: torch.Tensor) -> torch.Tensor:
     return R
 
 
-def random_pose_jitter(xyz: torch.Tensor, turn: float = math.radians(30), tilt: float = math.radians(10),
+def random_pose_jitter(xyz: torch.Tensor, turn: float = math.pi, tilt: float = math.radians(10),
                        scale_range=(0.9, 1.1), noise_std: float = 0.01, noise_clip: float = 0.05) -> torch.Tensor:
     """(n, 3) points of a shape in its canonical pose, turned about the up axis (y) by up to
     `turn` and tilted about x and z by up to `tilt` (uniform angles, radians), scaled per
-    axis by factors in scale_range, plus Gaussian noise (std noise_std, clipped at noise_clip):
+    axis by factors in scale_range, plus Gaussian noise (std noise_std, clipped at noise_clip).
+    Any turn by default: the principal axes fix up but not which end is the head (the
+    animals of SMAL_r face either way along it), so the heading must not be a cue; the tilt is
     what the principal-axis frame of another pose or another animal may differ by."""
     dev = xyz.device
     angle = lambda m: (torch.rand((), device=dev) * 2 - 1) * m
