@@ -33,30 +33,7 @@ from fmatch_cli.evaluate import raw_triangles  # noqa: E402
 from fmatch_cli.io_maps import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
-
-
-def plane_cut(verts, faces, rng, keep=(0.5, 0.8)):
-    """(kept vertex indices (m,), faces (f, 3) into them): the largest piece on one side of a
-    random plane through the shape, holding a fraction of the area within `keep`."""
-    from fmatch_cli.mesh import components
-
-    areas = vertex_areas(verts, faces)
-    while True:
-        normal = rng.normal(size=3)
-        height = verts @ (normal / np.linalg.norm(normal))
-        side = height < np.quantile(height, rng.uniform(*keep))
-        f = faces[side[faces].all(axis=1)]
-        n = len(verts)
-        _, label = components(n, np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]))
-        used = np.zeros(n, bool)
-        used[f.ravel()] = True
-        big = np.argmax(np.bincount(label[used], weights=areas[used]))
-        piece = used & (label == big)
-        if keep[0] <= areas[piece].sum() / areas.sum() <= keep[1]:
-            new = -np.ones(n, np.int64)
-            new[piece] = np.arange(piece.sum())
-            f = f[piece[f].all(axis=1)]
-            return np.flatnonzero(piece), new[f]
+from fmatch_cli.partial_shapes import plane_cut  # noqa: E402
 
 
 def write_off(path, verts, faces):
