@@ -114,6 +114,23 @@ def test_xyz_training_records_the_pose(dataset, tmp_path):
     assert read_checkpoint(str(out))["config"]["model"]["rotation"] == "canonical"
 
 
+def test_train_on_partial_shapes_records_the_options(dataset, tmp_path):
+    out = tmp_path / "partial.pt"
+    code, _, err = _train(dataset, out, tmp_path / "cache", "--partial", 1, "--partial-variants", 2)
+    assert code == 0, err
+    assert "partial shapes: 6 in the pool (3 plane cuts, 3 with holes," in " ".join(err.split())
+    train = read_checkpoint(str(out))["config"]["train"]
+    assert (train["partial"], train["partial_variants"]) == (1.0, 2)
+    assert "partial_rng" in read_checkpoint(str(out))["train_state"]
+    for bad in (["--partial", 2], ["--partial", -0.1]):
+        code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", *bad)
+        assert code == 2 and "'--partial'" in err and "0<=x<=1" in err, err
+        assert "Traceback" not in err
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial-variants", 3)
+    assert code == 2 and "--partial-variants needs --partial" in err, err
+    assert not (tmp_path / "bad.pt").exists()
+
+
 @pytest.mark.data
 def test_split_files_of_the_benchmark_data(fmatch_data):
     smal = os.path.join(fmatch_data, "SMAL_r")

@@ -108,6 +108,24 @@ def test_two_processes_average_the_gradients_stop_on_ctrl_c_and_resume_with_anot
     assert res["learned"] == pytest.approx(ref_model.learned(), rel=1e-4)
 
 
+def test_each_rank_takes_its_draw_of_pair_and_partial_shape(spheres, tmp_path):
+    """With N ranks, the step's N draws (pair, and whether and which part is Y) are the N next
+    draws of the one-process streams; rank r takes the r-th (DistTrainer._draw, no process group)."""
+    from fmatch_cli.distributed import DistTrainer
+    from fmatch_cli.train import Trainer
+
+    files, cache = spheres
+    make = lambda: Trainer(files, cfg(1, partial=0.5, partial_variants=2), str(tmp_path / "d.pt"), cache_dir=cache,
+                           log=lambda *a: None)
+    one = make()
+    serial = [one._draw() for _ in range(16)]
+    assert {v is None for _, _, v in serial} == {True, False}  # some steps full, some partial
+    for rank in (0, 1):
+        tr = make()
+        tr.rank, tr.world = rank, 2
+        assert [DistTrainer._draw(tr) for _ in range(8)] == serial[rank::2]
+
+
 def _rank_pids(parent: int) -> list[int]:
     """The spawned training processes of `parent` (not multiprocessing's resource tracker)."""
     pids = []

@@ -116,6 +116,70 @@ class TestTraining(unittest.TestCase):
         self.assertEqual(read_checkpoint(tr.best_path)["train_state"]["step"], 2)
         self.assertEqual(read_checkpoint(out)["config"]["train"]["validation"][-1], [4, 3.5])
 
+    def test_partial_steps_pair_a_full_x_with_a_part_of_y(self):
+        """--partial 1: every step's Y is a pool part of shape j, with its partial_diag target;
+        X stays the full shape i. --partial 0 never draws from the partial stream."""
+        from fmatch_cli.losses import partial_diag
+
+        out = os.path.join(self.tmp.name, "partial.pt")
+        logged, progress = [], []
+        tr = Trainer(self.files, small_cfg(4, partial=1.0, partial_variants=2), out, cache_dir=self.cache,
+                     log=logged.append, on_pool=lambda done, total: progress.append((done, total)))
+        self.assertEqual([len(p) for p in tr.pool], [2, 2, 2])
+        self.assertEqual([p.kind for p in tr.pool[0]], ["cut", "holes"])
+        self.assertEqual(progress[-1], (6, 6))
+        self.assertIn("partial shapes: 6 in the pool (3 plane cuts, 3 with holes,", logged[0])
+        seen = []
+        loss = tr._loss
+
+        def spy(ops_x, ops_y, augment, partial_y=None):
+            seen.append((ops_x, ops_y, partial_y))
+            return loss(ops_x, ops_y, augment, partial_y)
+
+        tr._loss = spy
+        tr.run()
+        self.assertEqual(len(seen), 4)
+        parts = {id(p.ops): p for ps in tr.pool for p in ps}
+        for ops_x, ops_y, diag in seen:
+            self.assertTrue(any(ops_x is o for o in tr.ops))                  # X: a full training shape
+            part = parts[id(ops_y)]                                          # Y: a part, with its target
+            self.assertLess(part.area_ratio, 0.95)
+            self.assertTrue(torch.equal(diag, partial_diag(30, part.area_ratio)))
+        train = read_checkpoint(out)["config"]["train"]
+        self.assertEqual((train["partial"], train["partial_variants"]), (1.0, 2))
+        full = Trainer(self.files, small_cfg(2), os.path.join(self.tmp.name, "full.pt"), cache_dir=self.cache,
+                       log=lambda *x: None)
+        before = full.partial_rng.bit_generator.state
+        full.run()
+        self.assertEqual(full.pool, [])
+        self.assertEqual(full.partial_rng.bit_generator.state, before)
+        self.assertNotIn("partial_rng", read_checkpoint(full.out)["train_state"])
+
+    def test_resume_with_partial_shapes_reproduces_the_uninterrupted_run(self):
+        cfg = lambda: small_cfg(6, partial=0.5, partial_variants=2)
+        a = os.path.join(self.tmp.name, "pa.pt")
+        b = os.path.join(self.tmp.name, "pb.pt")
+        Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None).run()
+
+        def interrupt(step, stats):
+            if step == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        with self.assertRaises(KeyboardInterrupt):
+            Trainer(self.files, cfg(), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
+        resumed = Trainer(self.files, cfg(), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
+        self.assertEqual(resumed.step, 3)
+        resumed.run()
+        sa, sb = read_checkpoint(a), read_checkpoint(b)
+        self.assertEqual(sa["train_state"]["partial_rng"], sb["train_state"]["partial_rng"])
+        for name in sa["model"]:
+            self.assertTrue(torch.equal(sa["model"][name], sb["model"][name]), name)
+        # a checkpoint written without partial shapes has no partial stream to resume
+        plain = os.path.join(self.tmp.name, "plain.pt")
+        Trainer(self.files, small_cfg(1), plain, cache_dir=self.cache, log=lambda *x: None).run()
+        with self.assertRaisesRegex(CheckpointError, "partial_rng"):
+            Trainer(self.files, cfg(), plain, cache_dir=self.cache, resume=True, log=lambda *x: None)
+
     def test_bad_checkpoints_give_a_clear_error(self):
         junk = os.path.join(self.tmp.name, "junk.pt")
         with open(junk, "wb") as fh:

@@ -227,9 +227,15 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
 @click.option("--bf16", is_flag=True,
               help="Run the network's linear layers in bfloat16 autocast (CPUs with AVX-512-bf16 or AMX, "
                    "CUDA devices with bf16); see docs/training.md.")
+@click.option("--partial", "partial", default=0.0, show_default=True, type=click.FloatRange(0, 1),
+              help="Share of the steps that pair a full shape with a partial shape (a plane cut or geodesic "
+                   "holes) of another, from a pool made at the start; see docs/training.md.")
+@click.option("--partial-variants", default=4, show_default=True, type=click.IntRange(1),
+              help="With --partial: partial shapes per training shape in the pool (half plane cuts, half holes).")
 @common_options()
 def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, sample, w_bij, w_orth, w_couple,
-          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, cache_dir, device, quiet):
+          w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, partial, partial_variants,
+          cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
 
@@ -248,6 +254,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
         raise click.UsageError("--pose needs --input xyz (WKS input does not depend on rotations)")
     if val_pairs is None and "--val-every" in _given_options(click.get_current_context()):
         raise click.UsageError("--val-every needs --val-pairs")
+    if partial == 0 and "--partial-variants" in _given_options(click.get_current_context()):
+        raise click.UsageError("--partial-variants needs --partial FRACTION > 0")
     if bf16 and not bf16_supported(select_device(device)):
         raise click.UsageError("--bf16: this device has no bfloat16 support (a CPU needs AVX-512-bf16 or AMX)")
     check_writable(out)  # before the training, not after it
@@ -264,7 +272,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
     cfg = TrainConfig(steps=steps, lr=lr, k=k, sample=sample, input_type=input_type, seed=seed,
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
-                      checkpoint_every=checkpoint_every, bf16=bf16,
+                      checkpoint_every=checkpoint_every, bf16=bf16, partial=partial, partial_variants=partial_variants,
                       model=dict(rotation=pose) if input_type == "xyz" else {})
     con = _console()
     if resume and not os.path.exists(out):
@@ -273,7 +281,12 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
     con.print(f"training on {len(files)} shapes ({names[0]} ... {names[-1]}), {steps} steps -> {out}")
     with progress(quiet) as bar:
         task = bar.add_task("train", total=steps, info="")
-        t0 = [None]
+        t0, pool_task = [None], []
+
+        def on_pool(done, total):
+            if not pool_task:
+                pool_task.append(bar.add_task("partial shapes", total=total, info=""))
+            bar.update(pool_task[0], completed=done)
 
         def on_step(step, st):
             import time as _t
@@ -298,7 +311,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
         job = TrainJob(files, cfg, out, cache_dir=cache_dir, device=device, resume=resume, init=init,
                        val_pairs=vals, val_every=val_every)
         res = run_training(job, nproc, on_step=on_step, log=con.print,
-                           on_start=lambda step: bar.update(task, completed=step))
+                           on_start=lambda step: bar.update(task, completed=step), on_pool=on_pool)
     learned, stats = res["learned"], res["stats"]
     con.print(f"saved {out} at step {res['step']}: lambda {learned['lambda_']:.2f}, gamma {learned['gamma']:.3f}"
               + (f", last loss {stats['loss']:.3f}" if stats else ""))

@@ -1,7 +1,8 @@
 """Data-parallel training over processes with torch DistributedDataParallel.
 
 N processes (ranks) train one model together: at every step each rank takes its own pair
-from one seeded pair stream (all ranks draw the step's N pairs, rank r trains on the r-th),
+from one seeded pair stream (all ranks draw the step's N pairs, rank r trains on the r-th; with
+--partial, each draw also decides from one partial stream whether its Y is a partial shape),
 DDP averages the gradients, and every rank takes the same Adam step, so the weights and the
 learned lambda and gamma stay identical. Backends: gloo on the CPU (one thread per process),
 nccl on CUDA (one GPU per process). Rank 0 alone writes checkpoints and reports progress;
@@ -93,9 +94,9 @@ class PairLoss(nn.Module):
         super().__init__()
         self.model, self.sample, self.weights, self.bf16 = model, sample, weights, bf16
 
-    def forward(self, ops_x, ops_y, generator, augment: bool):
+    def forward(self, ops_x, ops_y, generator, augment: bool, partial_y=None):
         return pair_step_loss(self.model, ops_x, ops_y, self.sample, generator, self.weights, augment=augment,
-                              bf16=self.bf16)
+                              bf16=self.bf16, partial_y=partial_y)
 
 
 def _seed(*words: int) -> int:
@@ -121,12 +122,12 @@ class DistTrainer(Trainer):
         self.gen.manual_seed(_seed(*words))
         torch.manual_seed(_seed(*words, 1))
 
-    def _pair(self):
-        pairs = [Trainer._pair(self) for _ in range(self.world)]  # the step's N draws
-        return pairs[self.rank]
+    def _draw(self):
+        draws = [Trainer._draw(self) for _ in range(self.world)]  # the step's N draws (pair, part)
+        return draws[self.rank]
 
-    def _loss(self, ops_x, ops_y, augment):
-        return self.ddp(ops_x, ops_y, self.gen, augment)
+    def _loss(self, ops_x, ops_y, augment, partial_y=None):
+        return self.ddp(ops_x, ops_y, self.gen, augment, partial_y)
 
     def _flag_tensor(self, values):
         dev = self.device if self.device.type == "cuda" else "cpu"
@@ -188,9 +189,9 @@ class ShardedValidator:
 
 
 def run_rank(job: TrainJob, rank: int, world: int, local_rank: int, init_method: str = "env://",
-             on_step=None, on_start=None, log=print, stop: list | None = None) -> dict:
+             on_step=None, on_start=None, log=print, stop: list | None = None, on_pool=None) -> dict:
     """Train as one rank: join the process group, train, leave it. Rank 0 reports through
-    on_step / on_start / log; the others say nothing. `stop`: a list that signal handlers
+    on_step / on_start / log / on_pool (the partial pool's progress); the others say nothing. `stop`: a list that signal handlers
     fill before the training loop starts (it becomes the trainer's). Returns result()."""
     import torch.distributed as dist
 
@@ -205,7 +206,7 @@ def run_rank(job: TrainJob, rank: int, world: int, local_rank: int, init_method:
         trainer = DistTrainer(job.files, job.cfg, job.out, rank, world, cache_dir=job.cache_dir, device=dev,
                               resume=job.resume, on_step=on_step if main else None,
                               log=log if main else (lambda *a: None), validator=validator,
-                              val_every=job.val_every, init=job.init)
+                              val_every=job.val_every, init=job.init, on_pool=on_pool if main else None)
         if stop is not None:
             trainer.stop = stop
         if main and on_start:
@@ -235,12 +236,13 @@ def result(trainer: Trainer, stats: dict) -> dict:
     return dict(step=trainer.step, learned=trainer.model.learned(), stats=stats)
 
 
-def run_single(job: TrainJob, on_step=None, on_start=None, log=print) -> dict:
+def run_single(job: TrainJob, on_step=None, on_start=None, log=print, on_pool=None) -> dict:
     """The one-process run (no process group)."""
     dev = select_device(job.device)
     validator = Validator(job.val_pairs, job.cfg.k, job.cache_dir, dev) if job.val_pairs else None
     trainer = Trainer(job.files, job.cfg, job.out, cache_dir=job.cache_dir, device=dev, resume=job.resume,
-                      on_step=on_step, log=log, validator=validator, val_every=job.val_every, init=job.init)
+                      on_step=on_step, log=log, validator=validator, val_every=job.val_every, init=job.init,
+                      on_pool=on_pool)
     if on_start:
         on_start(trainer.step)
     return result(trainer, trainer.run())
@@ -263,7 +265,8 @@ def _spawned_rank(rank: int, world: int, job: TrainJob, init_method: str, queue)
         on_step = lambda step, stats: send("step", step, stats)
         on_start = lambda step: send("start", step)
         log = lambda *a: send("log", " ".join(str(x) for x in a))
-        res = run_rank(job, rank, world, rank, init_method, on_step, on_start, log, stop=early)
+        on_pool = lambda done, total: send("pool", done, total)
+        res = run_rank(job, rank, world, rank, init_method, on_step, on_start, log, stop=early, on_pool=on_pool)
         send("done", rank, res)
     except KeyboardInterrupt:
         send("interrupted", rank)
@@ -287,7 +290,7 @@ def _last_step(out: str) -> str:
         return f"no checkpoint was written to {out}"
 
 
-def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=print) -> dict:
+def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=print, on_pool=None) -> dict:
     """Run N ranks on this machine with torch.multiprocessing and wait for them.
 
     The parent shows rank 0's progress, forwards Ctrl-C (SIGINT / SIGTERM) to every rank
@@ -331,6 +334,8 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
                     on_step(msg[1], msg[2])
                 elif kind == "start" and on_start:
                     on_start(msg[1])
+                elif kind == "pool" and on_pool:
+                    on_pool(msg[1], msg[2])
                 elif kind == "log":
                     log(msg[1])
                 elif kind == "done":
@@ -376,17 +381,18 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
     return results[0]
 
 
-def train(job: TrainJob, nproc: int = 1, on_step=None, on_start=None, log=print) -> dict:
+def train(job: TrainJob, nproc: int = 1, on_step=None, on_start=None, log=print, on_pool=None) -> dict:
     """`fmatch train`: one process, N spawned ranks, or this process as a torchrun rank.
-    Returns dict(step, learned, stats) (on torchrun ranks other than 0, that rank's view)."""
+    on_pool(done, total): progress of the partial pool (--partial). Returns dict(step, learned,
+    stats) (on torchrun ranks other than 0, that rank's view)."""
     el = elastic_rank()
     if el is not None and el[1] > 1:
         if nproc > 1:
             raise FmatchError("--nproc is for a run on one machine; under torchrun use --nproc-per-node")
-        return run_rank(job, *el, on_step=on_step, on_start=on_start, log=log)
+        return run_rank(job, *el, on_step=on_step, on_start=on_start, log=log, on_pool=on_pool)
     if nproc > 1:
-        return train_spawned(job, nproc, on_step, on_start, log)
-    return run_single(job, on_step, on_start, log)
+        return train_spawned(job, nproc, on_step, on_start, log, on_pool)
+    return run_single(job, on_step, on_start, log, on_pool)
 
 
 def is_main_process() -> bool:

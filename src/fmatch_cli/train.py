@@ -1,9 +1,21 @@
-"""Unsupervised training: random pairs, Adam with cosine decay, atomic checkpoints, exact resume."""
+"""Unsupervised training: random pairs, Adam with cosine decay, atomic checkpoints, exact resume.
+
+Partial shapes (cfg.partial > 0): a pool of cfg.partial_variants partial shapes of each training
+shape (partial_shapes.py: plane cuts and geodesic holes, alternately) is made once at the start
+from the seed, through the spectral cache like any mesh. At each step, with probability
+cfg.partial (its own seeded stream), the pair (X, Y) of shapes i, j becomes (X, Y') with Y' a
+random pool shape of j: X = the full shape i, Y' = the part, which is the Y side of
+pair_loss(..., partial_y=partial_diag(k, area(Y') / area(Y))), as `match` adapts a partial A to
+a full B (X = B, Y = A): C_xy, from the full shape's coefficients to the part's, is asked for
+C_xy^T C_xy = diag(1 on the first k * area ratio, 0 beyond), and bijectivity on that block only.
+"""
 from __future__ import annotations
 
 import json
 import os
 import time
+import warnings
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,7 +23,7 @@ import torch
 
 from .checkpoint import read_checkpoint, save_checkpoint
 from .errors import CheckpointError, FmatchError, InputError
-from .losses import DEFAULT_WEIGHTS, pair_loss, sample_shape
+from .losses import DEFAULT_WEIGHTS, pair_loss, partial_diag, sample_shape
 from .mesh import find_meshes
 from .nn.diffusion_net import ShapeOps
 from .nn.model import FMatchModel
@@ -32,6 +44,8 @@ class TrainConfig:
     checkpoint_every: float = 300.0
     augment: bool = True
     bf16: bool = False  # the network's linear layers in bfloat16 autocast (see bf16_supported)
+    partial: float = 0.0  # share of the steps whose Y is a partial shape (module docstring)
+    partial_variants: int = 4  # partial shapes per training shape in the pool
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
 
 
@@ -85,10 +99,11 @@ def bf16_supported(device: torch.device) -> bool:
 
 
 def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample: int, generator,
-                   weights=None, augment=False, bf16: bool = False):
+                   weights=None, augment=False, bf16: bool = False, partial_y=None):
     """Features, both functional maps and the sampled unsupervised loss of one pair.
     bf16: the network under bfloat16 autocast (its spectral and sparse parts stay float32);
-    the solver and the losses always run in float32."""
+    the solver and the losses always run in float32. partial_y: the diagonal target (k,) when
+    Y is a partial shape of a full X (losses.pair_loss)."""
     with torch.autocast(ops_x.mass.device.type, dtype=torch.bfloat16, enabled=bf16):
         F_x = model.features(ops_x, augment=augment)
         F_y = model.features(ops_y, augment=augment)
@@ -96,7 +111,53 @@ def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample:
     C_xy, C_yx = model.fmaps(F_x, F_y, ops_x, ops_y)
     smp_x = sample_shape(ops_x, sample, generator)
     smp_y = sample_shape(ops_y, sample, generator)
-    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, ops_x=ops_x, ops_y=ops_y)
+    return pair_loss(F_x, F_y, C_xy, C_yx, smp_x, smp_y, weights=weights, ops_x=ops_x, ops_y=ops_y,
+                     partial_y=partial_y)
+
+
+POOL_STREAM, PARTIAL_STREAM = 1, 2  # seed words of the pool's shapes and of the per-step choice
+
+
+@dataclass
+class PartialShape:
+    """A shape of the partial pool: ops of the part, diag (k,) = partial_diag of its area_ratio
+    (its area over its full shape's, in the files' units), kind 'cut' or 'holes'."""
+
+    ops: ShapeOps
+    diag: torch.Tensor
+    area_ratio: float
+    kind: str
+
+
+def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
+                 on_done=None) -> list:
+    """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name: even
+    variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape), each from its
+    own Generator seeded by (seed, the shape's name, the variant), so a shape's parts do not
+    depend on the other shapes; their spectra go through the cache (keyed by content), so a
+    later run with the same seed reads them back. on_done(done, total) after each part."""
+    from .cache import SpectralCache
+    from .match import mesh_area
+    from .mesh import validate
+    from .partial_shapes import partial_shape
+
+    cache, pool, total = SpectralCache(cache_dir), [], len(meshes) * variants
+    for mesh, name in zip(meshes, names):
+        full, parts = mesh_area(mesh), []
+        for v in range(variants):
+            rng = np.random.default_rng([seed, POOL_STREAM, zlib.crc32(name.encode()), v])
+            try:
+                kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v)
+            except InputError as exc:
+                raise InputError(f"{name}: {exc}") from None
+            part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
+            ratio = mesh_area(part) / full
+            parts.append(PartialShape(ShapeOps.from_shape(cache.get(part, k), device),
+                                      partial_diag(k, ratio).to(device), ratio, kind))
+            if on_done:
+                on_done(len(pool) * variants + v + 1, total)
+        pool.append(parts)
+    return pool
 
 
 def _lr_lambda(cfg: TrainConfig):
@@ -169,22 +230,31 @@ class Trainer:
 
     def __init__(self, files, cfg: TrainConfig, out: str, cache_dir=None, device="cpu",
                  resume: bool = False, on_step=None, log=print, validator=None, val_every: int = 500,
-                 init: str | None = None):
+                 init: str | None = None, on_pool=None):
         self.cfg, self.out, self.device, self.on_step, self.log = cfg, out, torch.device(device), on_step, log
         self.validator, self.val_every, self.val_history = validator, val_every, []
         self.names = [os.path.splitext(os.path.basename(f))[0] for f in files]
-        self.ops = []
+        self.ops, meshes = [], []
         for f in files:
-            _, shape, _ = load_shape(f, cfg.k, cache_dir)
+            mesh, shape, _ = load_shape(f, cfg.k, cache_dir)
+            meshes.append(mesh)
             self.ops.append(ShapeOps.from_shape(shape, self.device))
+        self.pool = []  # partial shapes of each training shape (module docstring)
+        if cfg.partial > 0:
+            self.pool = partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir,
+                                     self.device, on_pool)
+            self.log(self._pool_summary())
         torch.manual_seed(cfg.seed)  # before the model: its initial weights depend on the seed only
         self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
-        if uses_pose(self.model):  # each training shape in its upright principal-axis frame
+        if uses_pose(self.model):  # each training shape, and each part, in its upright principal-axis frame
             self.ops = [posed(o, training_frame(o.xyz, o.mass)) for o in self.ops]
+            for p in (p for parts in self.pool for p in parts):
+                p.ops = posed(p.ops, training_frame(p.ops.xyz, p.ops.mass))
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
         self.rng = np.random.default_rng(cfg.seed)  # the pair stream
         self.gen = torch.Generator().manual_seed(cfg.seed)  # the vertex samples
+        self.partial_rng = np.random.default_rng([cfg.seed, PARTIAL_STREAM])  # which steps take a part
         self.step = 0
         self.elapsed = 0.0
         self.stop = []  # signals received; the run ends after the current step
@@ -216,6 +286,9 @@ class Trainer:
             self.opt.load_state_dict(st["optimizer"])
             self.sched.load_state_dict(st["scheduler"])
             self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+            if self.cfg.partial > 0:
+                self.partial_rng.bit_generator.state = json.loads(st["partial_rng"])
+            self._check_partial_options(obj["config"].get("train", {}))
             self._set_rank_state(st)
             self.step = int(st["step"])
             self.elapsed = float(st["elapsed"])
@@ -227,6 +300,20 @@ class Trainer:
             raise CheckpointError(f"{self.out}: cannot resume from this checkpoint ({msg}); was it written "
                                   "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
+
+    def _check_partial_options(self, saved: dict):
+        was = (float(saved.get("partial", 0.0)), int(saved.get("partial_variants", self.cfg.partial_variants)))
+        if was != (self.cfg.partial, self.cfg.partial_variants):
+            warnings.warn(f"{self.out} was trained with --partial {was[0]:g} --partial-variants {was[1]}; "
+                          f"it continues with --partial {self.cfg.partial:g} "
+                          f"--partial-variants {self.cfg.partial_variants}")
+
+    def _pool_summary(self) -> str:
+        parts = [p for ps in self.pool for p in ps]
+        ratios = [p.area_ratio for p in parts]
+        cuts = sum(p.kind == "cut" for p in parts)
+        return (f"partial shapes: {len(parts)} in the pool ({cuts} plane cuts, {len(parts) - cuts} with holes, "
+                f"{min(ratios) * 100:.0f}-{max(ratios):.0%} of the area) for {self.cfg.partial:.0%} of the pairs")
 
     @property
     def best_path(self) -> str:
@@ -248,9 +335,12 @@ class Trainer:
             torch.cuda.set_rng_state(st["cuda_rng"], self.device)
 
     def _train_state(self) -> dict:
-        return dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
-                    numpy_rng=json.dumps(self.rng.bit_generator.state), step=self.step,
-                    elapsed=self.elapsed, **self._rank_state())
+        st = dict(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
+                  numpy_rng=json.dumps(self.rng.bit_generator.state), step=self.step,
+                  elapsed=self.elapsed, **self._rank_state())
+        if self.cfg.partial > 0:
+            st["partial_rng"] = json.dumps(self.partial_rng.bit_generator.state)
+        return st
 
     def save(self, path: str | None = None):
         self._write(path, self._train_state())
@@ -259,6 +349,7 @@ class Trainer:
         extra = dict(train=dict(steps=self.step, target_steps=self.cfg.steps, shapes=len(self.names),
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
+                                partial=self.cfg.partial, partial_variants=self.cfg.partial_variants,
                                 wall_seconds=round(self.elapsed, 1), validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
@@ -267,21 +358,35 @@ class Trainer:
         i, j = self.rng.choice(len(self.ops), size=2, replace=False)
         return int(i), int(j)
 
-    def _loss(self, ops_x, ops_y, augment):
+    def _draw(self) -> tuple[int, int, int | None]:
+        """(i, j, v): the next pair from the pair stream and, with probability cfg.partial (the
+        partial stream, drawn from only when cfg.partial > 0), the pool shape v of j that takes
+        Y's place; v None: Y is the full shape j."""
+        i, j = self._pair()
+        if self.cfg.partial <= 0 or self.partial_rng.random() >= self.cfg.partial:
+            return i, j, None
+        return i, j, int(self.partial_rng.integers(len(self.pool[j])))
+
+    def _loss(self, ops_x, ops_y, augment, partial_y=None):
         return pair_step_loss(self.model, ops_x, ops_y, self.cfg.sample, self.gen, self.cfg.weights,
-                              augment=augment, bf16=self.cfg.bf16)
+                              augment=augment, bf16=self.cfg.bf16, partial_y=partial_y)
 
     def _control(self, save_due: bool) -> tuple[bool, bool]:
         """(stop, save now) after a step; one process decides alone."""
         return bool(self.stop), save_due
 
     def train_step(self) -> dict:
-        i, j = self._pair()
+        i, j, v = self._draw()
         self.model.train()
         augment = self.cfg.augment and self.cfg.input_type == "xyz"
-        loss, terms = self._loss(self.ops[i], self.ops[j], augment)
+        if v is None:
+            loss, terms = self._loss(self.ops[i], self.ops[j], augment)
+        else:  # X the full shape i, Y a part of shape j
+            part = self.pool[j][v]
+            loss, terms = self._loss(self.ops[i], part.ops, augment, part.diag)
         if not torch.isfinite(loss):
-            raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {self.names[j]})")
+            y = self.names[j] if v is None else f"{self.names[j]} ({self.pool[j][v].kind} {v})"
+            raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {y})")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
