@@ -11,7 +11,7 @@ from fmatch_cli.match import Matcher
 from fmatch_cli.mesh import load_mesh
 from fmatch_cli.nn.diffusion_net import random_pose_jitter
 from fmatch_cli.nn.model import FMatchModel
-from fmatch_cli.pose import SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
+from fmatch_cli.pose import CANDIDATES, SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
 
 from conftest import EXAMPLES, write_mesh
 from test_invariance import random_rotation
@@ -68,14 +68,15 @@ def test_best_pose_picks_the_pair_of_frames_with_the_lowest_loss():
         def features(self, ops):
             return ops.xyz
 
-    frames = principal_frames(xyz, mass)
+    frames = principal_frames(xyz, mass, CANDIDATES)  # up either way
 
-    def loss_fn(model, F_a, F_b, o_a, o_b):  # lowest for A in frame 3 and B in frame 1
-        return (F_a - xyz @ frames[3]).abs().mean() + (F_b - xyz @ frames[1]).abs().mean()
+    def loss_fn(model, F_a, F_b, o_a, o_b):  # lowest for A upside down and B upright
+        return (F_a - xyz @ frames[1]).abs().mean() + (F_b - xyz @ frames[0]).abs().mean()
 
     o_a, o_b, loss, pose = best_pose(Model(), Ops(xyz), Ops(xyz), loss_fn)
-    assert pose == (3, 1) and loss < 1e-5
-    assert torch.allclose(o_a.xyz, xyz @ frames[3]) and torch.allclose(o_b.xyz, xyz @ frames[1])
+    assert pose == (1, 0) and loss < 1e-5
+    assert torch.allclose(o_a.xyz, xyz @ frames[1]) and torch.allclose(o_b.xyz, xyz @ frames[0])
+    assert float((frames[1][:, 1] + frames[0][:, 1]).abs().max()) < 1e-6  # the same axis, up the other way
 
 
 def test_posed_shares_the_operators_and_moves_only_the_coordinates():
@@ -124,5 +125,5 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     matcher = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0)
     plain, rotated = matcher.match(a, b), matcher.match(str(rot_a), str(rot_b))
     for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
-        assert tuple(res.info["pose"]["a"]) in SIGNS and tuple(res.info["pose"]["b"]) in SIGNS
+        assert tuple(res.info["pose"]["a"]) in CANDIDATES and tuple(res.info["pose"]["b"]) in CANDIDATES
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99

@@ -22,7 +22,7 @@ from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
 from .model_choice import AUTO, choose_model
-from .pose import SIGNS
+from .pose import CANDIDATES
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -340,8 +340,8 @@ class Matcher:
             if losses is not None and len(losses) > 1:
                 info["model_losses"] = losses
             info["model"] = name
-            if pose is not None:  # the principal-axis frames the model matched in (pose.SIGNS)
-                info["pose"] = dict(a=list(SIGNS[pose[0]]), b=list(SIGNS[pose[1]]))
+            if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
+                info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
             if self.tta == "auto":
                 model, (F_a, F_b), tta_info = adaptive_tta(self.models[name], ops_a, ops_b, self.tta_policy,
                                                            self.sample, partial_a=diag_a)

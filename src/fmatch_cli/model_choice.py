@@ -24,7 +24,7 @@ SAMPLE = 1000
 def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE, seed: int = 0) -> dict:
     """{name: (loss, ops_a, ops_b, pose)}: each model's unsupervised loss on the pair A, B
     (module docstring) and the shapes as that model sees them. For a canonical-pose model
-    (pose.py) the loss is the lowest over the 4 x 4 frame pairs, pose = (frame of A, frame of B);
+    (pose.py) the loss is the lowest over the 2 x 2 frame pairs, pose = (frame of A, frame of B);
     otherwise pose is None. partial_a: the diagonal target (k,) when A is a partial shape of B."""
     gen = torch.Generator().manual_seed(seed)
     smp_b, smp_a = sample_shape(ops_b, sample, gen), sample_shape(ops_a, sample, gen)

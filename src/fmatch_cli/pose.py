@@ -6,8 +6,9 @@ unit-area coordinates are expressed in the frame of its area-weighted principal 
 four-legged animal, head to tail) becomes x, the second e_1 (up) becomes y. The frame is
 rotation-equivariant; only the signs of e_0 and e_1 are undetermined, so each shape has four
 candidate frames (all proper rotations). Training takes, for each training shape, the
-candidate nearest its file's own frame (training data is upright with +y up); matching
-takes, for each pair, the candidates of A and B whose pair loss (model_choice) is lowest.
+candidate nearest its file's own frame (training data is upright with +y up) and turns it
+by any angle about up, so the sign of e_0 (which end is the head) is no cue; matching takes,
+for each pair, the signs of e_1 (up) of A and B whose pair loss (model_choice) is lowest.
 """
 from __future__ import annotations
 
@@ -16,11 +17,13 @@ import itertools
 import torch
 
 SIGNS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))  # (e_0, e_1) of the four frames
+# what matching tries: flipping e_0 (and so e_2) is a half turn about up, which training covers
+CANDIDATES = ((1.0, 1.0), (1.0, -1.0))
 
 
-def principal_frames(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
-    """(4, 3, 3) proper rotations R (columns e_0, e_1, e_2): the principal-axis frames of the
-    (n, 3) points with vertex weights mass (n,), one per sign choice of e_0, e_1 (SIGNS)."""
+def principal_frames(xyz: torch.Tensor, mass: torch.Tensor, signs=SIGNS) -> torch.Tensor:
+    """(len(signs), 3, 3) proper rotations R (columns e_0, e_1, e_2): the principal-axis frames
+    of the (n, 3) points with vertex weights mass (n,), one per sign choice of e_0, e_1."""
     w = (mass / mass.sum()).double()
     x = xyz.double()
     x = x - (w[:, None] * x).sum(0)
@@ -28,7 +31,7 @@ def principal_frames(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
     _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues
     e0, e1 = vecs[:, 2], vecs[:, 1]
     frames = []
-    for s0, s1 in SIGNS:
+    for s0, s1 in signs:
         a, b = s0 * e0, s1 * e1
         frames.append(torch.stack([a, b, torch.linalg.cross(a, b)], dim=1))
     return torch.stack(frames).to(xyz.dtype)
@@ -57,14 +60,15 @@ def uses_pose(model) -> bool:
 
 @torch.no_grad()
 def best_pose(model, ops_a, ops_b, loss_fn) -> tuple:
-    """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (SIGNS) whose
-    loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 4 + 4 feature passes, 16 losses."""
-    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass)]
-    cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass)]
+    """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (CANDIDATES: up
+    either way) whose loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 2 + 2 feature
+    passes, 4 losses."""
+    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)]
+    cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass, CANDIDATES)]
     F_a = [model.features(o) for o in cand_a]
     F_b = [model.features(o) for o in cand_b]
     best = None
-    for i, j in itertools.product(range(4), range(4)):
+    for i, j in itertools.product(range(len(cand_a)), range(len(cand_b))):
         loss = float(loss_fn(model, F_a[i], F_b[j], cand_a[i], cand_b[j]))
         if best is None or loss < best[0]:
             best = (loss, i, j)
