@@ -6,7 +6,8 @@ upright frame, and does the map depend on the files' axes?
 
 For each pair (no TTA): the error with both shapes in their upright training frames
 (pose.training_frame; the frames training used), with the frames chosen by the pair loss
-(the default path, model_choice.pair_poses), whether the chosen frames are the upright ones,
+(the default path, model_choice.pair_poses), whether the chosen frames have the upright ones'
+up,
 and with --rotated the error of `fmatch match` on copies of both shapes rotated, scaled and
 moved at random. Results go to bench/results/pose.json; a table is printed.
 """
@@ -78,7 +79,9 @@ def main():
                 p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mesh_b.faces, faces_a=mesh_a.faces)[0]
                 row[name] = error(to_original(p2p.numpy(), mesh_a, mesh_b), a, b, ga, gb)
                 if name == "chosen":
-                    row["same_frames"] = bool(torch.equal(oa.xyz, up[0].xyz) and torch.equal(ob.xyz, up[1].xyz))
+                    # the same up (e_1, the y column) as the upright frames; e_0's sign is free
+                    row["same_frames"] = bool(torch.allclose(oa.xyz[:, 1], up[0].xyz[:, 1]) and
+                                              torch.allclose(ob.xyz[:, 1], up[1].xyz[:, 1]))
             if args.rotated:
                 paths = []
                 for p, tag in ((a, "a"), (b, "b")):
@@ -94,7 +97,7 @@ def main():
     summary = {k: float(np.mean([r[k] for r in rows])) for k in keys}
     summary.update(pairs=len(rows), same_frames=sum(r["same_frames"] for r in rows), cpu=cpu_name(),
                    model=args.model, pairs_file=os.path.basename(args.pairs))
-    print("| pairs | " + " | ".join(keys) + " | chosen = upright |")
+    print("| pairs | " + " | ".join(keys) + " | chosen up = upright up |")
     print(f"| {len(rows)} | " + " | ".join(f"{summary[k]:.2f}" for k in keys) + f" | {summary['same_frames']} |")
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "pose.json"), "w") as fh:
