@@ -351,7 +351,10 @@ class TestShippedModel(unittest.TestCase):
                 continue
             model, cfg = load_model(name)
             self.assertEqual(cfg["k"], 200)
-            self.assertEqual(cfg["model"]["input_type"], "wks")
+            # people: intrinsic input; animals: coordinates in the canonical pose (docs/pose.md)
+            self.assertEqual(cfg["model"]["input_type"], "wks" if name == "faust" else "xyz")
+            if name == "smal":
+                self.assertEqual(cfg["model"]["rotation"], "canonical")
             learned = model.learned()
             self.assertTrue(0 < learned["gamma"] <= 1 and learned["lambda_"] > 0)
 
