@@ -27,6 +27,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
 from accuracy import cpu_name, ground_truth, val_pairs  # noqa: E402
+from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
 from fmatch_cli.match import Matcher, network_p2p  # noqa: E402
@@ -39,13 +40,6 @@ def random_rotation(rng):
     q, r = np.linalg.qr(rng.normal(size=(3, 3)))
     q = q * np.sign(np.diag(r))
     return q if np.linalg.det(q) > 0 else -q
-
-
-def write_off(path, verts, faces):
-    with open(path, "w") as fh:
-        fh.write(f"OFF\n{len(verts)} {len(faces)} 0\n")
-        np.savetxt(fh, verts, fmt="%.9g")
-        np.savetxt(fh, np.hstack([np.full((len(faces), 1), 3), faces]), fmt="%d")
 
 
 def error(p2p_ab, a, b, ga, gb):

@@ -12,6 +12,7 @@ for each pair, the signs of e_1 (up) of A and B whose pair loss (model_choice) i
 """
 from __future__ import annotations
 
+import copy
 import itertools
 
 import torch
@@ -46,8 +47,6 @@ def training_frame(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
 
 def posed(ops, R: torch.Tensor):
     """A view of ShapeOps `ops` whose coordinates are ops.xyz @ R (the other operators shared)."""
-    import copy
-
     out = copy.copy(ops)  # shallow: the spectral tensors are shared, not copied
     out.xyz = (ops.xyz @ R.to(ops.xyz)).contiguous()
     return out
