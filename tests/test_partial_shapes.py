@@ -82,3 +82,43 @@ def test_variants_alternate_cuts_and_holes_and_refuse_what_cannot_be_cut(bumpy):
         plane_cut(verts, faces, np.random.default_rng(0), keep=(0.999, 0.9999))
     with pytest.raises(InputError, match="point clouds"):
         plane_cut(verts, np.zeros((0, 3), np.int64), np.random.default_rng(0))
+
+
+def test_a_part_at_its_full_shapes_scale(bumpy):
+    """ShapeOps.at_area: a part normalised to unit area, put back to `area` of its full shape:
+    lengths by sqrt(area), eigenvalues by 1 / area; the gradients of the coordinate functions
+    (unit tangent directions) do not change with scale, and the mass and basis are kept."""
+    import torch
+
+    from fmatch_cli.nn.diffusion_net import ShapeOps
+    from fmatch_cli.spectral import compute_spectral
+
+    kept, faces = plane_cut(*bumpy, np.random.default_rng(0))
+    ops = ShapeOps.from_shape(compute_spectral(validate("part", bumpy[0][kept], faces), 20))
+    assert ops.at_area(1.0) is ops
+    half = ops.at_area(0.5)
+    assert torch.allclose(half.xyz, ops.xyz * 0.5 ** 0.5) and torch.allclose(half.evals, ops.evals * 2)
+    for grad in ("grad_x", "grad_y"):
+        g, g_half = getattr(ops, grad), getattr(half, grad)
+        assert torch.allclose(torch.sparse.mm(g_half, half.xyz), torch.sparse.mm(g, ops.xyz), atol=1e-5)
+    assert half.mass is ops.mass and half.evecs is ops.evecs and ops.xyz.abs().max() > 0
+
+
+def test_processes_share_the_pools_spectra(tmp_path, monkeypatch):
+    """partial_pool's shards (rank, world) together fill the cache with every part, each once,
+    so the whole pool then reads back without computing anything."""
+    from fmatch_cli import cache as cache_mod
+    from fmatch_cli.mesh import load_mesh
+    from fmatch_cli.train import partial_pool
+
+    from test_train import write_spheres
+
+    files = write_spheres(str(tmp_path))
+    meshes, names = [load_mesh(f) for f in files], [f"s{i}" for i in range(len(files))]
+    computed, compute = [], cache_mod.compute_spectral
+    monkeypatch.setattr(cache_mod, "compute_spectral", lambda m, k: computed.append(m.n_vertices) or compute(m, k))
+    cache = str(tmp_path / "cache")
+    assert partial_pool(meshes, names, 20, 3, 0, cache, shard=(0, 2)) == [] and len(computed) == 5  # parts 0, 2, .. 8
+    assert partial_pool(meshes, names, 20, 3, 0, cache, shard=(1, 2)) == [] and len(computed) == 9
+    pool = partial_pool(meshes, names, 20, 3, 0, cache)
+    assert len(computed) == 9 and [len(p) for p in pool] == [3, 3, 3]

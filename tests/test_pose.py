@@ -127,3 +127,33 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
         assert tuple(res.info["pose"]["a"]) in CANDIDATES and tuple(res.info["pose"]["b"]) in CANDIDATES
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
+
+
+def test_axis_frames_offer_every_principal_axis_as_up():
+    """A partial shape's principal axes need not keep the full shape's order: each of the six
+    signed axes is a candidate for up, and the frames follow a rotation of the shape."""
+    from fmatch_cli.pose import axis_frames
+
+    xyz, mass = ellipsoid_points()
+    frames = axis_frames(xyz, mass)
+    assert frames.shape == (6, 3, 3)
+    for R in frames:
+        assert torch.allclose(R.T @ R, torch.eye(3), atol=1e-5) and abs(float(torch.det(R)) - 1) < 1e-5
+    ups = {tuple(np.round(R[:, 1].numpy()).astype(int)) for R in frames}
+    assert ups == {(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)}
+    rot = torch.as_tensor(random_rotation(np.random.default_rng(5)), dtype=torch.float32)
+    moved_ups = torch.stack([R[:, 1] for R in axis_frames(xyz @ rot.T, mass)])
+    expected = torch.stack([rot @ R[:, 1] for R in frames])
+    dist = (moved_ups[:, None] - expected[None]).norm(dim=2)  # the same six ups (eigh's signs are free)
+    assert float(dist.min(1).values.max()) < 1e-3 and float(dist.min(0).values.max()) < 1e-3
+
+
+def test_training_frame_of_a_part_keeps_it_upright_when_its_axes_change_order():
+    """Cut an upright ellipsoid so that its up axis becomes the longest: the 4 principal
+    frames no longer contain the upright one, the any-axis candidates do."""
+    xyz, mass = ellipsoid_points(axes=(3.0, 2.0, 1.0))
+    part = xyz[xyz[:, 0].abs() < 0.6]  # a slice across x: y (2) is now longer than x
+    m = torch.ones(len(part))
+    assert float(training_frame(part, m)[1, 1]) < 0.5           # up lands on another axis
+    R = training_frame(part, m, any_up=True)
+    assert float(R[1, 1]) > 0.99 and float(torch.det(R)) > 0.99

@@ -16,7 +16,8 @@ from .nn.model import FMatchModel
 
 CHECKPOINT_FORMAT = 1
 SHIPPED_DIR = os.path.join(os.path.dirname(__file__), "models")
-SHIPPED = {"faust": "faust.pt", "smal": "smal.pt"}
+SHIPPED = {"faust": "faust.pt", "smal": "smal.pt", "partial": "partial.pt"}
+PARTIAL = "partial"  # the shipped model for a partial A (Matcher, docs/partial.md)
 
 
 def atomic_torch_save(obj, path: str) -> None:
@@ -43,7 +44,7 @@ def installed_models() -> list:
 
 
 def resolve_model(name_or_path: str | None) -> str:
-    """A shipped model name ('faust', 'smal') or a file path -> a file path."""
+    """A shipped model name ('faust', 'smal', 'partial') or a file path -> a file path."""
     name = name_or_path or "faust"
     if name in SHIPPED:
         path = os.path.join(SHIPPED_DIR, SHIPPED[name])

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from .errors import FmatchError, TrainingFailed
-from .train import Trainer, TrainConfig, Validator, pair_step_loss, select_device
+from .train import Trainer, TrainConfig, Validator, pair_step_loss, partial_pool, select_device
 
 DEFAULT_TIMEOUT = 600.0
 GRACE_SECONDS = 10.0  # how long the others may take to end after one rank failed
@@ -116,6 +116,17 @@ class DistTrainer(Trainer):
         self.ddp = nn.parallel.DistributedDataParallel(PairLoss(self.model, cfg.sample, cfg.weights, cfg.bf16))
 
     _resumed_rank = False
+
+    def _fill_pool_cache(self, meshes, cache_dir, on_pool):
+        """Each rank computes its share of the partial pool's spectra into the shared cache,
+        then all wait for each other and read the whole pool from it (with no cache, each
+        rank computes it all)."""
+        if cache_dir is None:
+            return
+        cfg = self.cfg
+        partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir, self.device,
+                     on_pool, shard=(self.rank, self.world))
+        self._dist.barrier()
 
     def _fresh_rank_streams(self, *words):
         """Rank r > 0 samples vertices (and augments) from its own seeded streams."""

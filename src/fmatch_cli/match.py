@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from . import axiomatic, confidence
-from .checkpoint import installed_models, load_model
+from .checkpoint import PARTIAL, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
@@ -295,10 +295,16 @@ class Matcher:
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy = sinkhorn, tta_policy or TTAPolicy()
         if method == "network":
-            # model None or "auto": every installed shipped model, one chosen per pair (model_choice)
-            names = (installed_models() or ["faust"]) if model in (None, AUTO) else [model]
+            # model None or "auto": the installed shipped full-shape models, one chosen per pair
+            # (model_choice), and the partial-shape model for a partial A where it is installed
+            auto = model in (None, AUTO)
+            installed = installed_models()
+            names = ([n for n in installed if n != PARTIAL] or ["faust"]) if auto else [model]
+            if auto and PARTIAL in installed:
+                names.append(PARTIAL)
             loaded = {name: load_model(name, self.device) for name in names}
-            self.models = {name: m for name, (m, _) in loaded.items()}
+            self.models = {name: m for name, (m, _) in loaded.items() if not (auto and name == PARTIAL)}
+            self.partial_models = {PARTIAL: loaded[PARTIAL][0]} if auto and PARTIAL in loaded else self.models
             self.model, self.cfg = loaded[names[0]]
             if len({int(cfg["k"]) for _, cfg in loaded.values()}) > 1:
                 raise FmatchError("the shipped models use different numbers of eigenfunctions; choose one with --model")
@@ -336,17 +342,21 @@ class Matcher:
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
-            name, losses, ops_a, ops_b, pose = choose_model(self.models, ops_a, ops_b, diag_a)
+            if partial:  # A at B's scale, as the partial shapes of training (ShapeOps.at_area)
+                ops_a = ops_a.at_area(min(area_ratio, 1.0))
+            models = self.partial_models if partial else self.models
+            name, losses, ops_a, ops_b, pose = choose_model(models, ops_a, ops_b, diag_a)
             if losses is not None and len(losses) > 1:
                 info["model_losses"] = losses
             info["model"] = name
             if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
-                info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
+                info["pose"] = dict(a=dict(up_axis=pose[0] // 2, up_sign=1 - 2 * (pose[0] % 2)) if partial
+                                    else list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
             if self.tta == "auto":
-                model, (F_a, F_b), tta_info = adaptive_tta(self.models[name], ops_a, ops_b, self.tta_policy,
+                model, (F_a, F_b), tta_info = adaptive_tta(models[name], ops_a, ops_b, self.tta_policy,
                                                            self.sample, partial_a=diag_a)
             else:
-                model, (F_a, F_b) = test_time_adapt(self.models[name], ops_a, ops_b, self.tta, self.sample,
+                model, (F_a, F_b) = test_time_adapt(models[name], ops_a, ops_b, self.tta, self.sample,
                                                     partial_a=diag_a, scope=self.tta_scope)
                 tta_info = dict(tta_steps=self.tta, tta_scope=self.tta_scope if self.tta else None,
                                 tta_stop="fixed")

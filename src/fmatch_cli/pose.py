@@ -38,10 +38,35 @@ def principal_frames(xyz: torch.Tensor, mass: torch.Tensor, signs=SIGNS) -> torc
     return torch.stack(frames).to(xyz.dtype)
 
 
-def training_frame(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+def axis_frames(xyz: torch.Tensor, mass: torch.Tensor, ups=range(6)) -> torch.Tensor:
+    """(len(ups), 3, 3) proper rotations whose second column (up) is one of the six signed
+    principal axes (up index u: axis u // 2, sign + for even u) and whose first is the next
+    principal axis: for a partial shape, whose principal axes need not keep the full shape's
+    order, every axis is a candidate for up (a turn about up, which training covers, gives
+    the other frames with that up)."""
+    w = (mass / mass.sum()).double()
+    x = xyz.double()
+    x = x - (w[:, None] * x).sum(0)
+    _, vecs = torch.linalg.eigh((w[:, None] * x).T @ x)
+    axes = vecs.flip(1)  # descending variance
+    frames = []
+    for u in ups:
+        b = axes[:, u // 2] * (1.0 if u % 2 == 0 else -1.0)
+        a = axes[:, (u // 2 + 1) % 3]
+        frames.append(torch.stack([a, b, torch.linalg.cross(a, b)], dim=1))
+    return torch.stack(frames).to(xyz.dtype)
+
+
+def training_frame(xyz: torch.Tensor, mass: torch.Tensor, any_up: bool = False) -> torch.Tensor:
     """(3, 3) the principal frame nearest the identity (largest trace): the candidate that
-    keeps an upright training shape upright."""
-    frames = principal_frames(xyz, mass)
+    keeps an upright training shape upright. any_up: among the frames with any principal
+    axis up (axis_frames, and their half turns about up), as for a partial shape."""
+    if any_up:
+        frames = axis_frames(xyz, mass)
+        half = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=frames.dtype))
+        frames = torch.cat([frames, frames @ half])
+    else:
+        frames = principal_frames(xyz, mass)
     return frames[int(torch.argmax(frames.diagonal(dim1=1, dim2=2).sum(1)))]
 
 
@@ -58,11 +83,14 @@ def uses_pose(model) -> bool:
 
 
 @torch.no_grad()
-def best_pose(model, ops_a, ops_b, loss_fn) -> tuple:
+def best_pose(model, ops_a, ops_b, loss_fn, partial_a: bool = False) -> tuple:
     """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (CANDIDATES: up
     either way) whose loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 2 + 2 feature
-    passes, 4 losses."""
-    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)]
+    passes, 4 losses. partial_a: A's candidates are axis_frames (any axis up): 6 + 2 passes,
+    12 losses."""
+    frames_a = axis_frames(ops_a.xyz, ops_a.mass) if partial_a else \
+        principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)
+    cand_a = [posed(ops_a, R) for R in frames_a]
     cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass, CANDIDATES)]
     F_a = [model.features(o) for o in cand_a]
     F_b = [model.features(o) for o in cand_b]

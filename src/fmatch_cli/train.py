@@ -130,12 +130,14 @@ class PartialShape:
 
 
 def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
-                 on_done=None) -> list:
+                 on_done=None, shard: tuple[int, int] | None = None) -> list:
     """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name: even
     variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape), each from its
     own Generator seeded by (seed, the shape's name, the variant), so a shape's parts do not
     depend on the other shapes; their spectra go through the cache (keyed by content), so a
-    later run with the same seed reads them back. on_done(done, total) after each part."""
+    later run with the same seed reads them back. on_done(done, total) after each part.
+    shard (rank, world): only fill the cache with the parts of index % world == rank (the
+    processes of a run share the work, then all read the whole pool); returns []."""
     from .cache import SpectralCache
     from .match import mesh_area
     from .mesh import validate
@@ -145,6 +147,8 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
     for mesh, name in zip(meshes, names):
         full, parts = mesh_area(mesh), []
         for v in range(variants):
+            if shard is not None and (len(pool) * variants + v) % shard[1] != shard[0]:
+                continue
             rng = np.random.default_rng([seed, POOL_STREAM, zlib.crc32(name.encode()), v])
             try:
                 kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v)
@@ -152,12 +156,17 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
                 raise InputError(f"{name}: {exc}") from None
             part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
             ratio = mesh_area(part) / full
-            parts.append(PartialShape(ShapeOps.from_shape(cache.get(part, k), device),
-                                      partial_diag(k, ratio).to(device), ratio, kind))
+            if shard is not None:
+                cache.get(part, k)
+                if on_done:
+                    on_done(len(pool) * variants + v + 1, total)
+                continue
+            ops = ShapeOps.from_shape(cache.get(part, k), device).at_area(min(ratio, 1.0))  # at the full scale
+            parts.append(PartialShape(ops, partial_diag(k, ratio).to(device), ratio, kind))
             if on_done:
                 on_done(len(pool) * variants + v + 1, total)
         pool.append(parts)
-    return pool
+    return [] if shard is not None else pool
 
 
 def _lr_lambda(cfg: TrainConfig):
@@ -241,6 +250,7 @@ class Trainer:
             self.ops.append(ShapeOps.from_shape(shape, self.device))
         self.pool = []  # partial shapes of each training shape (module docstring)
         if cfg.partial > 0:
+            self._fill_pool_cache(meshes, cache_dir, on_pool)
             self.pool = partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir,
                                      self.device, on_pool)
             self.log(self._pool_summary())
@@ -249,7 +259,7 @@ class Trainer:
         if uses_pose(self.model):  # each training shape, and each part, in its upright principal-axis frame
             self.ops = [posed(o, training_frame(o.xyz, o.mass)) for o in self.ops]
             for p in (p for parts in self.pool for p in parts):
-                p.ops = posed(p.ops, training_frame(p.ops.xyz, p.ops.mass))
+                p.ops = posed(p.ops, training_frame(p.ops.xyz, p.ops.mass, any_up=True))
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(cfg))
         self.rng = np.random.default_rng(cfg.seed)  # the pair stream
@@ -300,6 +310,9 @@ class Trainer:
             raise CheckpointError(f"{self.out}: cannot resume from this checkpoint ({msg}); was it written "
                                   "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
+
+    def _fill_pool_cache(self, meshes, cache_dir, on_pool):
+        """Compute the partial pool's spectra ahead of partial_pool (a no-op in one process)."""
 
     def _check_partial_options(self, saved: dict):
         was = (float(saved.get("partial", 0.0)), int(saved.get("partial_variants", self.cfg.partial_variants)))

@@ -6,6 +6,7 @@ Operators come from one `SpectralShape` through `ShapeOps` (torch tensors).
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import warnings
 from dataclasses import dataclass
@@ -59,6 +60,20 @@ class ShapeOps:
     @property
     def n(self) -> int:
         return int(self.mass.shape[0])
+
+    def at_area(self, area: float) -> "ShapeOps":
+        """A view of the shape scaled from unit area to total area `area` (lengths by sqrt(area)):
+        coordinates, eigenvalues (1 / area) and gradients (1 / sqrt(area)) change; mass, the
+        eigenfunctions and the stiffness are kept, so functional maps keep their normalisation.
+        A partial shape at its full shape's scale has the spectrum and coordinates of that part
+        of the full shape, which unit area would blow up by 1 / area."""
+        if area == 1.0:
+            return self
+        out = copy.copy(self)  # shallow: the unchanged tensors are shared
+        s = math.sqrt(area)
+        out.xyz, out.evals = self.xyz * s, self.evals / area
+        out.grad_x, out.grad_y = self.grad_x * (1.0 / s), self.grad_y * (1.0 / s)
+        return out
 
     @classmethod
     def from_shape(cls, s, device=None) -> "ShapeOps":
