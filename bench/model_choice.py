@@ -61,7 +61,8 @@ def choices(matcher, pairs, label):
         t0 = time.perf_counter()
         from fmatch_cli.model_choice import choose_model
 
-        name, losses = choose_model(matcher.models, ops_a, ops_b, diag)[:2]
+        models = matcher.partial_models if diag is not None else matcher.models
+        name, losses = choose_model(models, ops_a, ops_b, diag)[:2]
         rows.append(dict(a=os.path.basename(a), b=os.path.basename(b), chosen=name, losses=losses,
                          seconds=time.perf_counter() - t0))
         print(f"  [{label}] {n + 1}/{len(pairs)} {rows[-1]['a']} -> {rows[-1]['b']}: {name} {losses} "
