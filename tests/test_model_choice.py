@@ -3,7 +3,7 @@ import os
 
 import torch
 
-from fmatch_cli.checkpoint import PARTIAL, installed_models, load_model
+from fmatch_cli.checkpoint import PARTIAL_MODELS, installed_models, load_model
 from fmatch_cli.match import Matcher
 from fmatch_cli.model_choice import choose_model, pair_losses
 from fmatch_cli.nn.diffusion_net import ShapeOps
@@ -32,31 +32,31 @@ def test_the_trained_model_wins_on_its_shapes(tmp_path):
 
 
 def test_auto_picks_the_human_model_for_people(tmp_path):
-    if len(set(installed_models()) - {PARTIAL}) < 2:
+    if len(set(installed_models()) - set(PARTIAL_MODELS)) < 2:
         import pytest
 
         pytest.skip("needs both shipped models")
     a, b = (os.path.join(EXAMPLES, f"human_{n}_3k.obj") for n in ("rest", "run01"))
     res = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache")).match(a, b)
     assert res.info["model"] == "faust"
-    assert set(res.info["model_losses"]) == set(installed_models()) - {PARTIAL}  # full shapes: no partial model
+    assert set(res.info["model_losses"]) == set(installed_models()) - set(PARTIAL_MODELS)  # full shapes: no partial model
     assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache")).match(a, b).info["model"] == "smal"
 
 
-def test_auto_matches_a_partial_a_with_the_partial_model(tmp_path, monkeypatch):
-    """With a shipped partial model installed, `--model auto` gives it every partial A and
-    keeps choosing among the full-shape models otherwise."""
+def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
+    """With shipped partial-shape models installed, `--model auto` chooses among them for a
+    partial A and among the full-shape models otherwise; a named model is used as it is."""
     import trimesh
 
     from fmatch_cli import checkpoint
     from fmatch_cli.checkpoint import save_checkpoint
 
     monkeypatch.setattr(checkpoint, "SHIPPED_DIR", str(tmp_path))
-    for i, name in enumerate(("faust", "smal", "partial")):
+    for i, name in enumerate(("faust", "smal", "faust_partial", "smal_partial")):
         torch.manual_seed(i)
         model = FMatchModel(input_type="xyz", rotation="canonical", width=16, n_blocks=1, c_out=16, k_eig=16)
         save_checkpoint(str(tmp_path / checkpoint.SHIPPED[name]), model, 30)
-    assert installed_models() == ["faust", "smal", "partial"]
+    assert installed_models() == ["faust", "smal", "faust_partial", "smal_partial"]
     full = os.path.join(EXAMPLES, "human_rest_3k.obj")
     mesh = trimesh.load(full, process=False)
     keep = mesh.vertices[mesh.faces].mean(1)[:, 1] > mesh.vertices[:, 1].mean()  # the upper body
@@ -64,10 +64,10 @@ def test_auto_matches_a_partial_a_with_the_partial_model(tmp_path, monkeypatch):
     trimesh.Trimesh(mesh.vertices, mesh.faces[keep]).export(part)
     matcher = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache"), refine=0)
     res = matcher.match(part, os.path.join(EXAMPLES, "human_run01_3k.obj"))
-    assert res.info["partial"] and res.info["model"] == PARTIAL
+    assert res.info["partial"] and set(res.info["model_losses"]) == set(PARTIAL_MODELS)
+    assert res.info["model"] == min(res.info["model_losses"], key=res.info["model_losses"].get)
     assert set(res.info["pose"]["a"]) == {"up_axis", "up_sign"}  # any principal axis may be up
     res = matcher.match(full, os.path.join(EXAMPLES, "human_run01_3k.obj"))
-    assert not res.info["partial"] and res.info["model"] in ("faust", "smal")
-    assert set(res.info["model_losses"]) == {"faust", "smal"}
+    assert not res.info["partial"] and set(res.info["model_losses"]) == {"faust", "smal"}
     assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(
         part, full).info["model"] == "smal"  # a named model is used for a partial A too

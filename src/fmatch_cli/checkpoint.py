@@ -16,8 +16,9 @@ from .nn.model import FMatchModel
 
 CHECKPOINT_FORMAT = 1
 SHIPPED_DIR = os.path.join(os.path.dirname(__file__), "models")
-SHIPPED = {"faust": "faust.pt", "smal": "smal.pt", "partial": "partial.pt"}
-PARTIAL = "partial"  # the shipped model for a partial A (Matcher, docs/partial.md)
+SHIPPED = {"faust": "faust.pt", "smal": "smal.pt", "faust_partial": "faust_partial.pt",
+           "smal_partial": "smal_partial.pt"}
+PARTIAL_MODELS = ("faust_partial", "smal_partial")  # for a partial A (Matcher, docs/partial.md)
 
 
 def atomic_torch_save(obj, path: str) -> None:
@@ -44,7 +45,7 @@ def installed_models() -> list:
 
 
 def resolve_model(name_or_path: str | None) -> str:
-    """A shipped model name ('faust', 'smal', 'partial') or a file path -> a file path."""
+    """A shipped model name (SHIPPED) or a file path -> a file path."""
     name = name_or_path or "faust"
     if name in SHIPPED:
         path = os.path.join(SHIPPED_DIR, SHIPPED[name])

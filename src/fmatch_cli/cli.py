@@ -321,9 +321,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.argument("meshes", nargs=-1, type=click.Path(), metavar="[A B]")
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="Output map A -> B (.txt or .npy).")
 @click.option("--model", default="auto", show_default=True,
-              help="Shipped model name (faust: humans, smal: animals, partial: a partial A, humans or "
-                   "animals), a checkpoint file, or auto: the partial model for a partial A, otherwise for each "
-                   "pair the shipped full-shape model whose unsupervised loss on it is lowest.")
+              help="Shipped model name (faust: humans, smal: animals; faust_partial, smal_partial: a partial "
+                   "A), a checkpoint file, or auto: for each pair the shipped model whose unsupervised loss on it "
+                   "is lowest, among the partial-shape models for a partial A.")
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default="auto", type=TTASteps(), show_default=True,
