@@ -72,12 +72,13 @@ def main():
     ap.add_argument("--pairs", type=int, default=6)
     ap.add_argument("--model", default="auto")
     ap.add_argument("--tta", default="0")
+    ap.add_argument("--refine", type=int, default=None, help="Matcher's refine [default: its default]")
     ap.add_argument("--label", default=None)
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     tta = args.tta if args.tta == "auto" else int(args.tta)
-    matcher = Matcher(model=args.model, tta=tta)
+    matcher = Matcher(model=args.model, tta=tta, **({} if args.refine is None else dict(refine=args.refine)))
     results = {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):

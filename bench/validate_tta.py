@@ -59,10 +59,13 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
     """{'loss': [per step], 'error': {step: error x100}, 'step_seconds': mean}."""
     import torch
 
-    mesh_a, ops_a = matcher._shape(a)
-    mesh_b, ops_b = matcher._shape(b)
+    from fmatch_cli.model_choice import choose_model
+
+    mesh_a, _, ops_a, _ = matcher._shape(a)
+    mesh_b, _, ops_b, _ = matcher._shape(b)
+    name, _, ops_a, ops_b, _ = choose_model(matcher.models, ops_a, ops_b)  # a canonical-pose model's frames
     gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
-    tuned = copy.deepcopy(matcher.model).train()
+    tuned = copy.deepcopy(matcher.models[name]).train()
     stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, 1e-3, torch.Generator().manual_seed(0))
     losses, errors, spent = [], {}, 0.0
     for t in range(steps + 1):

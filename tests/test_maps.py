@@ -136,3 +136,4 @@ class TestZoomoutBoth(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+

@@ -6,8 +6,6 @@ recovered from C_ba by nearest neighbours of the rows of Phi_a C_ba among those 
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
@@ -191,10 +189,10 @@ def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor
 
 
 def spectral_points(C_ba, evecs_a, evecs_b, emb_a=None, emb_b=None):
-    """The points whose nearest neighbours give the maps of C_ba (k_a, k_b): Phi_a C_ba (n_a, k_b)
-    and Phi_b (n_b, k_b), each joined by its emb (n, d) when given."""
-    k_a, k_b = C_ba.shape
-    query, base = evecs_a[:, :k_a] @ C_ba, evecs_b[:, :k_b]
+    """The points whose nearest neighbours give the maps of C_ba (k, k): Phi_a C_ba (n_a, k)
+    and Phi_b (n_b, k), each joined by its emb (n, d) when given."""
+    k = C_ba.shape[0]
+    query, base = evecs_a[:, :k] @ C_ba, evecs_b[:, :k]
     if emb_a is not None:
         query, base = torch.cat([query, emb_a], 1), torch.cat([base, emb_b], 1)
     return query, base
@@ -269,19 +267,16 @@ def laplacian_fmap(desc_a, desc_b, evals_a, evals_b, evecs_trans_a, evecs_trans_
 
 
 def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5,
-            faces_b=None, max_targets: int = MAX_TARGETS, emb_a=None, emb_b=None, area_ratio=None):
+            faces_b=None, max_targets: int = MAX_TARGETS, emb_a=None, emb_b=None):
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
-    faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search).
-    area_ratio: A is a part of B with that share of its area; C_ba is then rectangular, B's first
-    k functions against A's first ceil(area_ratio * k), which span them on the part (Weyl's law)."""
-    k = C_ba.shape[1]
+    faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search)."""
+    k = C_ba.shape[0]
     n_b = evecs_b.shape[0]
     nbrs = neighbours(faces_b, n_b) if searches_subset(n_b, faces_b, max_targets) else None
     p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     while k < k_final:
         k = min(k + step, k_final)
-        k_a = k if area_ratio is None else max(1, min(k, math.ceil(area_ratio * k)))
-        C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k_a], evecs_b[:, :k])
+        C_ba = p2p_to_fmap(p2p, evecs_trans_a[:k], evecs_b[:, :k])
         p2p = fmap_to_p2p(C_ba, evecs_a, evecs_b, faces_b, max_targets, nbrs, emb_a, emb_b)
     return p2p, C_ba
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -251,7 +250,7 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
-                axes: int = DEFAULT_FEATURE_AXES, area_ratio=None):
+                axes: int = DEFAULT_FEATURE_AXES):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -261,8 +260,7 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     bijective: refine A -> B and B -> A together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
     else A -> B alone (p2p_ba None); sinkhorn: the both-ways refinement reads its final maps
     from the entropic transport plan (maps.sinkhorn_maps). Chunked, no n x n matrix; on a shape larger than
-    max_targets the searches into it start from a random subset and descend over its edges.
-    area_ratio: A is a part of B with that share of its area (one way only; maps.zoomout)."""
+    max_targets the searches into it start from a random subset and descend over its edges."""
     if not refine:
         p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
         return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
@@ -271,11 +269,9 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     k = ops_a.evecs.shape[1]
     if not bijective:
         p2p_ab, k0 = _feature_map(F_a, F_b, faces_b, max_targets), min(refine, k)
-        k0_a = k0 if area_ratio is None else max(1, min(k0, math.ceil(area_ratio * k0)))
-        C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0_a], ops_b.evecs[:, :k0])
+        C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0], ops_b.evecs[:, :k0])
         p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=step,
-                               faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b,
-                               area_ratio=area_ratio)
+                               faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
         return p2p_ab, C_ba, None
     p2p_ab, p2p_ba = _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
     p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
@@ -372,9 +368,7 @@ class Matcher:
                 bijective = self.bijective and not partial and not large
                 opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
                             sinkhorn=self.sinkhorn and bijective)  # the plan ends the both-ways refinement only
-                rect = area_ratio if partial and os.environ.get("FMATCH_PZOOM") == "1" else None
-                p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces,
-                                                   area_ratio=rect, **opts)
+                p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
                 if both and p2p_ba is None:
                     p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
             info.update(tta="auto" if self.tta == "auto" else "fixed", **tta_info, **opts, **model.learned())
