@@ -66,7 +66,6 @@ def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     res = matcher.match(part, os.path.join(EXAMPLES, "human_run01_3k.obj"))
     assert res.info["partial"] and set(res.info["model_losses"]) == set(PARTIAL_MODELS)
     assert res.info["model"] == min(res.info["model_losses"], key=res.info["model_losses"].get)
-    assert set(res.info["pose"]["a"]) == {"up_axis", "up_sign"}  # any principal axis may be up
     res = matcher.match(full, os.path.join(EXAMPLES, "human_run01_3k.obj"))
     assert not res.info["partial"] and set(res.info["model_losses"]) == {"faust", "smal"}
     assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(

@@ -349,8 +349,7 @@ class Matcher:
                 info["model_losses"] = losses
             info["model"] = name
             if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
-                info["pose"] = dict(a=dict(up_axis=pose[0] // 2, up_sign=1 - 2 * (pose[0] % 2)) if partial
-                                    else list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
+                info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
             if self.tta == "auto":
                 model, (F_a, F_b), tta_info = adaptive_tta(models[name], ops_a, ops_b, self.tta_policy,
                                                            self.sample, partial_a=diag_a)

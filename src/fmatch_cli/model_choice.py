@@ -36,7 +36,7 @@ def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE,
     out = {}
     for name, model in models.items():
         if uses_pose(model):
-            o_a, o_b, loss, pose = best_pose(model, ops_a, ops_b, loss_fn, partial_a=partial_a is not None)
+            o_a, o_b, loss, pose = best_pose(model, ops_a, ops_b, loss_fn)
         else:
             o_a, o_b, pose = ops_a, ops_b, None
             loss = float(loss_fn(model, model.features(ops_a), model.features(ops_b), ops_a, ops_b))

@@ -42,8 +42,8 @@ def axis_frames(xyz: torch.Tensor, mass: torch.Tensor, ups=range(6)) -> torch.Te
     """(len(ups), 3, 3) proper rotations whose second column (up) is one of the six signed
     principal axes (up index u: axis u // 2, sign + for even u) and whose first is the next
     principal axis: for a partial shape, whose principal axes need not keep the full shape's
-    order, every axis is a candidate for up (a turn about up, which training covers, gives
-    the other frames with that up)."""
+    order, every axis is a candidate for up in training (training_frame); a turn about up,
+    which training covers, gives the other frames with that up."""
     w = (mass / mass.sum()).double()
     x = xyz.double()
     x = x - (w[:, None] * x).sum(0)
@@ -83,14 +83,11 @@ def uses_pose(model) -> bool:
 
 
 @torch.no_grad()
-def best_pose(model, ops_a, ops_b, loss_fn, partial_a: bool = False) -> tuple:
+def best_pose(model, ops_a, ops_b, loss_fn) -> tuple:
     """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (CANDIDATES: up
     either way) whose loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 2 + 2 feature
-    passes, 4 losses. partial_a: A's candidates are axis_frames (any axis up): 6 + 2 passes,
-    12 losses."""
-    frames_a = axis_frames(ops_a.xyz, ops_a.mass) if partial_a else \
-        principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)
-    cand_a = [posed(ops_a, R) for R in frames_a]
+    passes, 4 losses."""
+    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)]
     cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass, CANDIDATES)]
     F_a = [model.features(o) for o in cand_a]
     F_b = [model.features(o) for o in cand_b]
