@@ -22,15 +22,21 @@ SIGNS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))  # (e_0, e_1) of th
 CANDIDATES = ((1.0, 1.0), (1.0, -1.0))
 
 
-def principal_frames(xyz: torch.Tensor, mass: torch.Tensor, signs=SIGNS) -> torch.Tensor:
-    """(len(signs), 3, 3) proper rotations R (columns e_0, e_1, e_2): the principal-axis frames
-    of the (n, 3) points with vertex weights mass (n,), one per sign choice of e_0, e_1."""
+def principal_axes(xyz: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """(3, 3) float64, columns the area-weighted principal axes of the (n, 3) points with vertex
+    weights mass (n,), the largest variance first (signs as eigh gives them)."""
     w = (mass / mass.sum()).double()
     x = xyz.double()
     x = x - (w[:, None] * x).sum(0)
-    cov = (w[:, None] * x).T @ x
-    _, vecs = torch.linalg.eigh(cov)  # ascending eigenvalues
-    e0, e1 = vecs[:, 2], vecs[:, 1]
+    _, vecs = torch.linalg.eigh((w[:, None] * x).T @ x)  # ascending eigenvalues
+    return vecs.flip(1)
+
+
+def principal_frames(xyz: torch.Tensor, mass: torch.Tensor, signs=SIGNS) -> torch.Tensor:
+    """(len(signs), 3, 3) proper rotations R (columns e_0, e_1, e_2): the principal-axis frames
+    of the (n, 3) points with vertex weights mass (n,), one per sign choice of e_0, e_1."""
+    axes = principal_axes(xyz, mass)
+    e0, e1 = axes[:, 0], axes[:, 1]
     frames = []
     for s0, s1 in signs:
         a, b = s0 * e0, s1 * e1
@@ -44,11 +50,7 @@ def axis_frames(xyz: torch.Tensor, mass: torch.Tensor, ups=range(6)) -> torch.Te
     principal axis: for a partial shape, whose principal axes need not keep the full shape's
     order, every axis is a candidate for up in training (training_frame); a turn about up,
     which training covers, gives the other frames with that up."""
-    w = (mass / mass.sum()).double()
-    x = xyz.double()
-    x = x - (w[:, None] * x).sum(0)
-    _, vecs = torch.linalg.eigh((w[:, None] * x).T @ x)
-    axes = vecs.flip(1)  # descending variance
+    axes = principal_axes(xyz, mass)
     frames = []
     for u in ups:
         b = axes[:, u // 2] * (1.0 if u % 2 == 0 else -1.0)
