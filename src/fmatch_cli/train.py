@@ -156,13 +156,10 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
                 raise InputError(f"{name}: {exc}") from None
             part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
             ratio = mesh_area(part) / full
-            if shard is not None:
-                cache.get(part, k)
-                if on_done:
-                    on_done(len(pool) * variants + v + 1, total)
-                continue
-            ops = ShapeOps.from_shape(cache.get(part, k), device).at_area(min(ratio, 1.0))  # at the full scale
-            parts.append(PartialShape(ops, partial_diag(k, ratio).to(device), ratio, kind))
+            spectrum = cache.get(part, k)
+            if shard is None:
+                ops = ShapeOps.from_shape(spectrum, device).at_area(min(ratio, 1.0))  # at the full scale
+                parts.append(PartialShape(ops, partial_diag(k, ratio).to(device), ratio, kind))
             if on_done:
                 on_done(len(pool) * variants + v + 1, total)
         pool.append(parts)
