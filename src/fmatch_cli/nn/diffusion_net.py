@@ -66,7 +66,7 @@ class ShapeOps:
         coordinates, eigenvalues (1 / area) and gradients (1 / sqrt(area)) change; mass, the
         eigenfunctions and the stiffness are kept, so functional maps keep their normalisation.
         A partial shape at its full shape's scale has the spectrum and coordinates of that part
-        of the full shape, which unit area would blow up by 1 / area."""
+        of the full shape, which unit area would blow up by 1 / sqrt(area) in length."""
         if area == 1.0:
             return self
         out = copy.copy(self)  # shallow: the unchanged tensors are shared
