@@ -39,15 +39,37 @@ def test_beats_the_old_baseline(humans):
     assert error(a, p2p_ba) < 0.5 * old
 
 
+def mirror_map(shape):
+    """The rest pose's left/right self-map (x -> -x), vertex to nearest vertex."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(shape.vertices).query(shape.vertices * np.array([-1.0, 1.0, 1.0]))[1]
+
+
+def test_the_start_kept_is_the_most_confident(humans):
+    a, b = humans
+    _, _, _, info = axiomatic.match_shapes(a, b, starts=(20, 30), k_final=60)
+    assert [s["k0"] for s in info["starts"]] == [20, 30]
+    confidences = [s["confidence"] for s in info["starts"]]
+    assert info["k0"] == info["starts"][int(np.argmax(confidences))]["k0"]
+
+
+def test_the_score_that_chooses_a_start_rejects_the_mirrored_map(humans):
+    """map_score sees what the descriptors cannot: the left/right mirror of the true map (an
+    isometry too) scores far below the true map."""
+    a, b = humans
+    same, mirror = np.arange(len(a.vertices)), mirror_map(a)
+    true, flipped = axiomatic.map_score(a, b, same, same), axiomatic.map_score(a, b, mirror, mirror)
+    assert flipped < 0.5 * true, (true, flipped)
+
+
 def test_orientation_term_is_what_separates_left_from_right(humans):
     """The functional maps of the true map and of the left/right mirrored one: the descriptor
     terms hardly tell them apart (WKS is intrinsic), the orientation term does."""
-    from scipy.spatial import cKDTree
-
     a, b = humans
     s_a, s_b = axiomatic.spectral_data(a), axiomatic.spectral_data(b)
     k0 = axiomatic.K0
-    mirror = cKDTree(a.vertices).query(a.vertices * np.array([-1.0, 1.0, 1.0]))[1]  # rest pose's self-map
+    mirror = mirror_map(a)
     ops = [axiomatic._operators(s, axiomatic.descriptors(s), k0, True) for s in (s_a, s_b)]
     (D_a, X_a, O_a), (D_b, X_b, O_b) = ops
     X_a, X_b = axiomatic._unit(X_a, X_b)

@@ -26,7 +26,8 @@ import numpy as np
 from .spectral import wks
 
 # chosen on 10 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
-K0 = 30            # size of the solved map
+K0 = 30            # size of the solved map (solve_fmap's default)
+STARTS = (20, 25, 30)  # sizes of the maps solved and refined in match_shapes; the most confident kept
 N_DESCR = 100      # WKS energies computed; every DESCR_STEP-th is kept
 DESCR_STEP = 5
 WKS_EIG = 50       # eigenpairs the descriptors are built from
@@ -185,29 +186,59 @@ def spectral_data(shape, orient: bool = True) -> SpectralData:
                         shape.grad_y.astype(np.float64) if oriented else None)
 
 
-def match_shapes(shape_a, shape_b, k0: int = K0, k_final: int = K_FINAL, step: int = ZOOM_STEP,
+def refine(C_ba, s_a: SpectralData, s_b: SpectralData, sub_a, sub_b, k_final: int, step: int):
+    """ZoomOut of one starting map (zoomout_sampled), then its full-resolution nearest-neighbour
+    maps both ways: (C_ba (k_final, k_final), p2p_ab (n_a,), p2p_ba (n_b,)), numpy."""
+    import torch
+
+    from .maps import nn_query_both, spectral_points
+
+    C_ba = zoomout_sampled(C_ba, s_a.evecs, s_b.evecs, sub_a, sub_b, k_final, step)
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+    p2p_ab, p2p_ba = nn_query_both(*spectral_points(t(C_ba), t(s_a.evecs), t(s_b.evecs)))
+    return C_ba, p2p_ab.numpy(), p2p_ba.numpy()
+
+
+def map_score(shape_a, shape_b, p2p_ab, p2p_ba) -> float:
+    """The confidence (confidence.py) of the maps p2p_ab, p2p_ba between two
+    spectral.SpectralShape: how a start is chosen, with no ground truth."""
+    from . import confidence
+
+    res = confidence.residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
+                               shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
+    return confidence.score(res)
+
+
+def match_shapes(shape_a, shape_b, starts=STARTS, k_final: int = K_FINAL, step: int = ZOOM_STEP,
                  samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True):
     """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
 
-    solve_fmap at k0, ZoomOut both ways on farthest-point samples up to k_final
-    (zoomout_sampled), then the full-resolution maps of the final size from maps.zoomout_both
-    (its averaged functional map; the final maps from the entropic transport plan, or nearest
-    neighbours without transport, as for a partial A whose area cannot cover all of B)."""
+    For each size k0 in starts (an int: one start), solve_fmap at k0 and ZoomOut both ways on
+    farthest-point samples up to k_final (zoomout_sampled); of these maps the one whose
+    full-resolution nearest-neighbour maps have the highest confidence (map_score) is kept.
+    Its final maps come from the entropic transport plan (maps.sinkhorn_maps), or are the
+    nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
     import torch
 
-    from .maps import nn_query_both, sinkhorn_maps, spectral_points
+    from .maps import sinkhorn_maps, spectral_points
 
     s_a, s_b = spectral_data(shape_a, orient), spectral_data(shape_b, orient)
-    C_ba, info = solve_fmap(s_a, s_b, k0=k0, weights=weights, orient=orient)
     k_final = int(min(k_final, s_a.evals.shape[0], s_b.evals.shape[0]))
     sub_a = farthest_points(shape_a.vertices, samples)
     sub_b = farthest_points(shape_b.vertices, samples)
-    C_ba = zoomout_sampled(C_ba, s_a.evecs, s_b.evecs, sub_a, sub_b, k_final, step)
-    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
-    points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
+    starts = [int(starts)] if np.isscalar(starts) else [int(k) for k in starts]
+    best, tried = None, []
+    for k0 in starts:
+        C0, info = solve_fmap(s_a, s_b, k0=k0, weights=weights, orient=orient)
+        C_ba, p2p_ab, p2p_ba = refine(C0, s_a, s_b, sub_a, sub_b, k_final, step)
+        score = map_score(shape_a, shape_b, p2p_ab, p2p_ba) if len(starts) > 1 else None
+        tried.append(dict(k0=info["k0"], confidence=None if score is None else round(score, 4)))
+        if best is None or score > best[0]:
+            best = (score, C_ba, p2p_ab, p2p_ba, info)
+    _, C_ba, p2p_ab, p2p_ba, info = best
     if transport:
-        p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass))
-    else:
-        p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
-    info.update(k_final=k_final, zoomout_step=step, samples=int(len(sub_a)))
-    return p2p_ab.numpy(), p2p_ba.numpy(), C_ba, info
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+        points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
+        p2p_ab, p2p_ba = (p.numpy() for p in sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass)))
+    info.update(starts=tried, k_final=k_final, zoomout_step=step, samples=int(len(sub_a)))
+    return p2p_ab, p2p_ba, C_ba, info
