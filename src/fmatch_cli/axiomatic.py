@@ -15,6 +15,10 @@ of Ren et al. 2018: it commutes with the map only where the map keeps the surfac
 orientation, which intrinsic descriptors (symmetric under a left/right flip) cannot tell.
 s normalises the eigenvalue differences to unit Frobenius norm.
 
+match_shapes solves this for several sizes k0 (STARTS), refines each by ZoomOut and keeps the
+map with the highest confidence (confidence.py), which sees what the energy cannot: a map
+mirrored over part of the body turns its triangles over.
+
 Everything is plain numpy (float64); the energy and its gradient are closed-form.
 """
 from __future__ import annotations
