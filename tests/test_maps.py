@@ -136,4 +136,3 @@ class TestZoomoutBoth(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
-

@@ -208,9 +208,7 @@ def map_score(shape_a, shape_b, p2p_ab, p2p_ba) -> float:
     spectral.SpectralShape: how a start is chosen, with no ground truth."""
     from . import confidence
 
-    res = confidence.residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
-                               shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
-    return confidence.score(res)
+    return confidence.score(confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba))
 
 
 def match_shapes(shape_a, shape_b, starts=STARTS, k_final: int = K_FINAL, step: int = ZOOM_STEP,

@@ -89,6 +89,12 @@ def features(res: dict) -> np.ndarray:
     return np.array([math.log((TYPICAL[n] if res.get(n) is None else res[n]) + FLOORS[n]) for n in WEIGHTS])
 
 
+def shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
+    """residuals of the map p2p_ab (p2p_ba) between two spectral.SpectralShape (cleaned vertices)."""
+    return residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
+                     shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
+
+
 def score(res: dict, intercept: float | None = None, weights=None) -> float:
     """Confidence in [0, 1] from residuals (the logistic model; weights as WEIGHTS' order)."""
     w = np.array(list(WEIGHTS.values()) if weights is None else weights, dtype=np.float64)

@@ -394,8 +394,7 @@ class Matcher:
 def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
     """info entries for the map p2p_ab (cleaned vertices; p2p_ba when computed):
     confidence in [0, 1] and the raw residuals (confidence.py)."""
-    res = confidence.residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
-                               shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
+    res = confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba)
     return dict(confidence=round(confidence.score(res), 4),
                 residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
 
