@@ -14,6 +14,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import platform
 import statistics
 import sys
@@ -185,6 +186,39 @@ def replace_section(path, title, text):
     os.replace(path + ".tmp", path)
 
 
+def merge_parts(results) -> dict:
+    """{dataset: {row: merged row}} for every complete set of rows 'LABEL, part i/n' (the rows of
+    one run split over n processes): per-pair lists in the whole run's order, the mean error and
+    median seconds recomputed, the AUC as the pair-weighted mean of the parts' (exact where every
+    pair has as many ground-truth points, as in FAUST_r and SMAL_r)."""
+    out = {}
+    for ds, rows in results.items():
+        groups = {}
+        for name, r in rows.items():
+            m = re.fullmatch(r"(.*), part (\d+)/(\d+)", name)
+            if m:
+                groups.setdefault((m.group(1), int(m.group(3))), {})[int(m.group(2))] = r
+        for (label, n), parts in groups.items():
+            if sorted(parts) != list(range(1, n + 1)):
+                continue
+            total = sum(p["pairs"] for p in parts.values())
+            row = dict(parts[1], pairs=total, command=parts[1]["command"].replace(f" --zoomout-part 1/{n}", "")
+                       .replace(f" --tta-part 1/{n}", ""))
+            for key in ("per_pair", "per_pair_tta_steps", "per_pair_tta_loss_first", "seconds", "confidence", "residuals"):
+                if key in row:
+                    row[key] = [None] * total
+                    for i, p in parts.items():
+                        row[key][i - 1::n] = p[key]
+            row["error"] = float(np.mean(row["per_pair"]))
+            row["auc"] = float(sum(p["auc"] * p["pairs"] for p in parts.values()) / total)
+            row["median_seconds"] = float(statistics.median(row["seconds"]))
+            row["mean_seconds"] = float(np.mean(row["seconds"]))
+            row["spearman"] = spearman(row["confidence"], row["per_pair"])
+            row["merged_from"] = n
+            out.setdefault(ds, {})[label] = row
+    return out
+
+
 def _store(res_path, ds, rows) -> dict:
     """Write the rows just measured for one dataset into accuracy.json as it is now (other runs
     may be going on beside this one), atomically; returns the whole file's results."""
@@ -241,9 +275,28 @@ def main():
     ap.add_argument("--tta-part", default=None,
                     help="I/N: the TTA row measures every N-th pair of its sample from the I-th (1-based), "
                          "stored as its own row, so N processes can share a long TTA run")
+    ap.add_argument("--zoomout-part", default=None,
+                    help="I/N: the zoomout row measures every N-th of its pairs from the I-th (1-based), stored as "
+                         "its own row; --merge-parts joins the N rows into one")
+    ap.add_argument("--merge-parts", action="store_true",
+                    help="replace each complete set of 'part i/n' rows of accuracy.json by their merged row")
     ap.add_argument("--methods", default="network,tta,zoomout",
                     help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
+    if args.merge_parts:
+        res_path = os.path.join(HERE, "results", "accuracy.json")
+        with open(res_path) as fh:
+            results = json.load(fh)
+        for ds, rows in merge_parts(results).items():
+            for label, row in rows.items():
+                for i in range(1, row["merged_from"] + 1):
+                    results[ds].pop(f"{label}, part {i}/{row['merged_from']}", None)
+                results[ds][label] = row
+        tmp = f"{res_path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as fh:
+            json.dump(results, fh, indent=1)
+        os.replace(tmp, res_path)
+        return
     args.tta = args.tta if args.tta == "auto" else int(args.tta)
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -290,9 +343,11 @@ def main():
             rows[label] = dict(
                 run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
-            rows[ZOOMOUT_ROW] = dict(
-                run(Matcher(method="zoomout", cache_dir=cache), subset(pairs, args.zoomout_pairs), "zoomout"),
-                command=cmd)
+            sub, label = subset(pairs, args.zoomout_pairs), ZOOMOUT_ROW
+            if args.zoomout_part:
+                i, n = (int(x) for x in args.zoomout_part.split("/"))
+                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            rows[label] = dict(run(Matcher(method="zoomout", cache_dir=cache), sub, "zoomout"), command=cmd)
         if ds in PAPER and not args.val:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
         if ds in PAPER_ZOOMOUT and not args.val:

@@ -85,7 +85,29 @@ def test_orientation_term_is_what_separates_left_from_right(humans):
     assert flipped[2] > 2 * true[2]                                 # orientation: far apart
 
 
-def test_gradient_matches_finite_differences(humans):
+def test_resolvent_mask_is_bounded_and_vanishes_on_equal_eigenvalues():
+    ev = np.array([0.0, 1.0, 2.5, 40.0, 900.0])
+    res, sq = axiomatic.laplacian_mask(ev, ev, "resolvent"), axiomatic.laplacian_mask(ev, ev, "squared")
+    assert np.allclose(np.diag(res), 0) and np.allclose(np.diag(sq), 0)
+    assert np.isclose(np.linalg.norm(res), 1) and np.isclose(np.linalg.norm(sq), 1)
+    # the squared mask is all in its far corner; the resolvent one spreads over the low spectrum too
+    assert sq[0, 1] / sq.max() < 1e-5 < res[0, 1] / res.max()
+    with pytest.raises(ValueError):
+        axiomatic.laplacian_mask(ev, ev, "cubic")
+
+
+def test_starts_are_specs_and_reported(humans):
+    """match_shapes takes Start specs (descriptors, weights, size) and lists each in info."""
+    a, b = humans
+    wide = axiomatic.Start(20, **axiomatic.WIDE)
+    _, _, _, info = axiomatic.match_shapes(a, b, starts=(axiomatic.Start(20), wide), k_final=60)
+    assert [s["wks_eigenpairs"] for s in info["starts"]] == [axiomatic.WKS_EIG, 128]
+    assert info["starts"][1]["weights"] == list(axiomatic.WIDE["weights"])
+    assert info["start"] == int(np.argmax([s["confidence"] for s in info["starts"]]))
+
+
+@pytest.mark.parametrize("mask", ["squared", "resolvent"])
+def test_gradient_matches_finite_differences(humans, mask):
     a, b = humans
     s_a, s_b = axiomatic.spectral_data(a), axiomatic.spectral_data(b)
     k0 = 8
@@ -94,7 +116,7 @@ def test_gradient_matches_finite_differences(humans):
         d = axiomatic.descriptors(s)
         parts.append(axiomatic._operators(s, d, k0, True))
     (D_a, X_a, O_a), (D_b, X_b, O_b) = parts
-    f = axiomatic.energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, s_a.evals, s_b.evals, (1.0, 0.1, 0.5, 0.5))
+    f = axiomatic.energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, s_a.evals, s_b.evals, (1.0, 0.1, 0.5, 0.5), mask)
     c = np.random.default_rng(0).normal(size=k0 * k0)
     E, g = f(c)
     d = np.random.default_rng(1).normal(size=k0 * k0)

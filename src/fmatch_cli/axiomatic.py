@@ -31,15 +31,38 @@ from .spectral import wks
 
 # chosen on 10 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
 K0 = 30            # size of the solved map (solve_fmap's default)
-STARTS = (20, 25, 30)  # sizes of the maps solved and refined in match_shapes; the most confident kept
 N_DESCR = 100      # WKS energies computed; every DESCR_STEP-th is kept
 DESCR_STEP = 5
 WKS_EIG = 50       # eigenpairs the descriptors are built from
 W_DESC, W_LAP, W_DCOMM, W_ORIENT = 1.0, 1e-2, 1e-1, 1.0
+MASK = "resolvent"  # the Laplacian commutativity's penalty (laplacian_mask)
 LBFGS_ITERS = 300
 K_FINAL = 200      # ZoomOut's last size
 ZOOM_STEP = 5
 SAMPLES = 1000     # farthest-point samples per shape for ZoomOut's sizes before the last
+
+
+@dataclass(frozen=True)
+class Start:
+    """One starting map of match_shapes: the energy solved at size k0, with WKS built from
+    n_eig eigenpairs (every step-th of N_DESCR energies kept) and the terms' weights."""
+
+    k0: int
+    n_eig: int = WKS_EIG
+    step: int = DESCR_STEP
+    weights: tuple = (W_DESC, W_LAP, W_DCOMM, W_ORIENT)
+    mask: str = MASK
+
+    def describe(self) -> dict:
+        return dict(k0=self.k0, wks_eigenpairs=self.n_eig, descriptor_step=self.step, weights=list(self.weights))
+
+
+# the second energy: WKS from 128 eigenpairs (every 2nd of 100 energies: 50 channels), Laplacian and
+# descriptor commutativity ten times as strong; it fails on other pairs than the first
+WIDE = dict(n_eig=128, step=2, weights=(1.0, 0.1, 1.0, 1.0))
+START_SIZES = (20, 25, 30, 35)
+# chosen on 60 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
+STARTS = tuple(Start(k0) for k0 in START_SIZES) + tuple(Start(k0, **WIDE) for k0 in START_SIZES)
 
 
 @dataclass
@@ -90,11 +113,29 @@ def _unit(ops_a, ops_b):
     return ops_a / s[:, None, None], ops_b / s[:, None, None]
 
 
-def energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, evals_a, evals_b, weights):
+def laplacian_mask(evals_a, evals_b, kind: str = "squared", gamma: float = 0.5) -> np.ndarray:
+    """(k_a, k_b) penalty on C_ba[i, j], scaled to unit Frobenius norm: "squared" is
+    (lambda_a,i - lambda_b,j)^2; "resolvent" is |R(lambda_a,i) - R(lambda_b,j)|^2 with
+    R(l) = 1 / (l^gamma - i) on eigenvalues divided by the largest (Ren et al. 2019), bounded
+    where the squared difference grows without end with the eigenvalues."""
+    ea, eb = np.asarray(evals_a, np.float64), np.asarray(evals_b, np.float64)
+    if kind == "squared":
+        mask = (ea[:, None] - eb[None, :]) ** 2
+    elif kind == "resolvent":
+        top = max(float(np.abs(ea).max()), float(np.abs(eb).max()), 1e-30)
+        pa, pb = (np.abs(ea) / top) ** gamma, (np.abs(eb) / top) ** gamma
+        re = (pa / (pa ** 2 + 1))[:, None] - (pb / (pb ** 2 + 1))[None, :]
+        im = (1 / (pa ** 2 + 1))[:, None] - (1 / (pb ** 2 + 1))[None, :]
+        mask = re ** 2 + im ** 2
+    else:
+        raise ValueError(f"unknown Laplacian mask {kind!r} (squared, resolvent)")
+    return mask / (np.linalg.norm(mask) + 1e-30)
+
+
+def energy_terms(k0, D_a, D_b, X_a, X_b, O_a, O_b, evals_a, evals_b, weights, mask: str = "squared"):
     """The energy's closure: f(c) -> (E, dE/dc) over the flattened C_ba (k0 * k0,)."""
     w_desc, w_lap, w_dcomm, w_orient = weights
-    lap = (evals_a[:k0, None] - evals_b[None, :k0]) ** 2
-    lap = lap / (np.linalg.norm(lap) + 1e-30)
+    lap = laplacian_mask(evals_a[:k0], evals_b[:k0], mask)
     comm = [(w, P, Q) for w, P, Q in ((w_dcomm, X_b, X_a), (w_orient, O_b, O_a)) if w > 0 and P is not None]
 
     def f(c):
@@ -119,7 +160,8 @@ def initial_map(s_a: SpectralData, s_b: SpectralData, k0: int) -> np.ndarray:
 
 
 def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = K0, weights=None, n_descr: int = N_DESCR,
-               step: int = DESCR_STEP, n_eig: int = WKS_EIG, iters: int = LBFGS_ITERS, orient: bool = True):
+               step: int = DESCR_STEP, n_eig: int = WKS_EIG, iters: int = LBFGS_ITERS, orient: bool = True,
+               mask: str = MASK):
     """(C_ba (k0, k0), info dict): the energy's minimiser by L-BFGS-B from initial_map.
     The orientation term is used where both shapes have gradient operators (faces) and orient."""
     from scipy.optimize import fmin_l_bfgs_b
@@ -136,7 +178,7 @@ def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = K0, weights=None,
         O_a, O_b = _unit(O_a, O_b)
     scale = np.sqrt((D_a ** 2).sum() + (D_b ** 2).sum()) / np.sqrt(2) + 1e-30  # unit-size descriptor term
     f = energy_terms(k0, D_a / scale, D_b / scale, X_a, X_b, O_a, O_b, np.asarray(s_a.evals, np.float64),
-                     np.asarray(s_b.evals, np.float64), weights if use_orient else weights[:3] + (0.0,))
+                     np.asarray(s_b.evals, np.float64), weights if use_orient else weights[:3] + (0.0,), mask)
     c, E, run = fmin_l_bfgs_b(f, initial_map(s_a, s_b, k0).ravel(), maxiter=iters)
     info = dict(k0=k0, descriptors=int(desc_a.shape[1]), orientation_term=use_orient,
                 lbfgs_iterations=int(run["nit"]), energy=float(E))
@@ -211,15 +253,20 @@ def map_score(shape_a, shape_b, p2p_ab, p2p_ba) -> float:
     return confidence.score(confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba))
 
 
-def match_shapes(shape_a, shape_b, starts=STARTS, k_final: int = K_FINAL, step: int = ZOOM_STEP,
+def _as_start(spec) -> "Start":
+    return spec if isinstance(spec, Start) else Start(int(spec))
+
+
+def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: int = ZOOM_STEP,
                  samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True):
     """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
 
-    For each size k0 in starts (an int: one start), solve_fmap at k0 and ZoomOut both ways on
-    farthest-point samples up to k_final (zoomout_sampled); of these maps the one whose
-    full-resolution nearest-neighbour maps have the highest confidence (map_score) is kept.
-    Its final maps come from the entropic transport plan (maps.sinkhorn_maps), or are the
-    nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
+    starts: Start specs or sizes k0 (an int: one start) [STARTS]. Each start is solved
+    (solve_fmap) and refined by ZoomOut both ways on farthest-point samples up to k_final
+    (zoomout_sampled); of these maps the one whose full-resolution nearest-neighbour maps have
+    the highest confidence (map_score) is kept. weights, when given, replace every start's.
+    The kept map's final maps come from the entropic transport plan (maps.sinkhorn_maps), or
+    are the nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
     import torch
 
     from .maps import sinkhorn_maps, spectral_points
@@ -228,15 +275,17 @@ def match_shapes(shape_a, shape_b, starts=STARTS, k_final: int = K_FINAL, step: 
     k_final = int(min(k_final, s_a.evals.shape[0], s_b.evals.shape[0]))
     sub_a = farthest_points(shape_a.vertices, samples)
     sub_b = farthest_points(shape_b.vertices, samples)
-    starts = [int(starts)] if np.isscalar(starts) else [int(k) for k in starts]
+    starts = STARTS if starts is None else starts
+    starts = [_as_start(starts)] if np.isscalar(starts) or isinstance(starts, Start) else [_as_start(k) for k in starts]
     best, tried = None, []
-    for k0 in starts:
-        C0, info = solve_fmap(s_a, s_b, k0=k0, weights=weights, orient=orient)
+    for n, spec in enumerate(starts):
+        C0, info = solve_fmap(s_a, s_b, k0=spec.k0, weights=weights or spec.weights, n_eig=spec.n_eig,
+                              step=spec.step, orient=orient, mask=spec.mask)
         C_ba, p2p_ab, p2p_ba = refine(C0, s_a, s_b, sub_a, sub_b, k_final, step)
         score = map_score(shape_a, shape_b, p2p_ab, p2p_ba) if len(starts) > 1 else None
-        tried.append(dict(k0=info["k0"], confidence=None if score is None else round(score, 4)))
+        tried.append(dict(spec.describe(), confidence=None if score is None else round(score, 4)))
         if best is None or score > best[0]:
-            best = (score, C_ba, p2p_ab, p2p_ba, info)
+            best = (score, C_ba, p2p_ab, p2p_ba, dict(info, start=n))
     _, C_ba, p2p_ab, p2p_ba, info = best
     if transport:
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
