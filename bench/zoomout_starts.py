@@ -3,13 +3,14 @@
 For every pair of a validation file (training shapes only), each start of a grid (two energies
 x four sizes k0, axiomatic.Start) is solved, refined by ZoomOut both ways to 200 and scored by
 the confidence (axiomatic.map_score); its nearest-neighbour map's mean geodesic error x100 is
-recorded. The table then gives, for families of starts, the error of the start the confidence
-picks, as match_shapes would, and the seconds the family costs per pair.
+recorded. The tables then give, for families of starts, the error of the start that
+axiomatic.start_score picks (as match_shapes does) or the confidence picks, and the seconds the
+family costs per pair.
 
     python bench/zoomout_starts.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
     python bench/zoomout_starts.py --part 1/2 ...   # every 2nd pair from the 1st; --table joins the parts
 
-Results: bench/results/zoomout_starts.json ({pair: {start: error, confidence, seconds}}).
+Results: bench/results/zoomout_starts.json ({file: {pair: {start: error, confidence, residuals, seconds}}}).
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ FAMILIES = {
 
 
 def measure(pair, cache):
+    from fmatch_cli import confidence
     from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors
     from fmatch_cli.io_maps import read_vertex_list
     from fmatch_cli.preprocess import load_shape
@@ -64,20 +66,30 @@ def measure(pair, cache):
         t = time.perf_counter()
         C0, _ = ax.solve_fmap(da, db, k0=spec.k0, weights=spec.weights, n_eig=spec.n_eig, step=spec.step, mask=spec.mask)
         _, p_ab, p_ba = ax.refine(C0, da, db, sub_a, sub_b, ax.K_FINAL, ax.ZOOM_STEP)
-        conf = ax.map_score(sa, sb, p_ab, p_ba)
+        resid = confidence.shape_residuals(sa, sb, p_ab, p_ba)
+        conf = confidence.score(resid)
         err = float(geodesic_errors(None, None, p_ab, gta, gtb, geo=geo).mean() * 100)
-        row[name] = dict(err=err, conf=conf, sec=time.perf_counter() - t)
+        row[name] = dict(err=err, conf=conf, resid=resid, sec=time.perf_counter() - t)
     return row
 
 
-def table(results, files):
+def pick_key(pick):
+    """(row -> sort key, lowest first) for the way a start is picked: 'score' (axiomatic.start_score,
+    as shipped) or 'confidence' (the confidence's own model)."""
+    if pick == "score":
+        return lambda r: -ax.start_score(r["resid"])
+    return lambda r: -r["conf"]
+
+
+def table(results, files, pick="score"):
+    key = pick_key(pick)
     lines = ["| starts | n | " + " | ".join(os.path.basename(f) for f in files) + " | all | one person | two | > 5 | s / pair |",
              "|---|---|" + "---|" * (len(files) + 5)]
     for fam, names in FAMILIES.items():
         cells, every = [], []
         for f in files:
             rows = results.get(os.path.basename(f), {})
-            errs = [min((-r[c]["conf"], r[c]["err"]) for c in names)[1] for r in rows.values()]
+            errs = [min((key(r[c]), r[c]["err"]) for c in names)[1] for r in rows.values()]
             cells.append(f"{np.mean(errs):.2f}" if errs else "-")
             every += [(k, e, sum(r[c]["sec"] for c in names)) for (k, r), e in zip(rows.items(), errs)]
         e = np.array([x[1] for x in every])
@@ -94,6 +106,7 @@ def main():
     ap.add_argument("--part", default="1/1", help="I/N: every N-th pair from the I-th")
     ap.add_argument("--table", action="store_true", help="print the table of the stored results only")
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--pick", default="score,confidence", help="how a family's start is picked: score, confidence or both")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -118,7 +131,8 @@ def main():
                 with open(tmp, "w") as fh:
                     json.dump(results, fh, indent=1)
                 os.replace(tmp, path)
-    print(table(load(), args.pairs))
+    for pick in args.pick.split(","):
+        print(f"\npicked by {pick}:\n" + table(load(), args.pairs, pick))
 
 
 if __name__ == "__main__":

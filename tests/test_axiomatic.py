@@ -46,12 +46,21 @@ def mirror_map(shape):
     return cKDTree(shape.vertices).query(shape.vertices * np.array([-1.0, 1.0, 1.0]))[1]
 
 
-def test_the_start_kept_is_the_most_confident(humans):
+def test_the_start_kept_has_the_highest_score(humans):
     a, b = humans
     _, _, _, info = axiomatic.match_shapes(a, b, starts=(20, 30), k_final=60)
     assert [s["k0"] for s in info["starts"]] == [20, 30]
-    confidences = [s["confidence"] for s in info["starts"]]
-    assert info["k0"] == info["starts"][int(np.argmax(confidences))]["k0"]
+    scores = [s["score"] for s in info["starts"]]
+    assert info["k0"] == info["starts"][int(np.argmax(scores))]["k0"]
+
+
+def test_start_score_prefers_lower_residuals():
+    good = dict(orthogonality=0.2, area=0.1, bijectivity=0.01, orientation=0.01)
+    for name in good:
+        worse = dict(good, **{name: good[name] * 10})
+        assert axiomatic.start_score(worse) < axiomatic.start_score(good), name
+    cloud = dict(good, orientation=None)  # a point cloud: the residual is missing, not fatal
+    assert np.isfinite(axiomatic.start_score(cloud))
 
 
 def test_the_score_that_chooses_a_start_rejects_the_mirrored_map(humans):
@@ -103,7 +112,7 @@ def test_starts_are_specs_and_reported(humans):
     _, _, _, info = axiomatic.match_shapes(a, b, starts=(axiomatic.Start(20), wide), k_final=60)
     assert [s["wks_eigenpairs"] for s in info["starts"]] == [axiomatic.WKS_EIG, 128]
     assert info["starts"][1]["weights"] == list(axiomatic.WIDE["weights"])
-    assert info["start"] == int(np.argmax([s["confidence"] for s in info["starts"]]))
+    assert info["start"] == int(np.argmax([s["score"] for s in info["starts"]]))
 
 
 @pytest.mark.parametrize("mask", ["squared", "resolvent"])

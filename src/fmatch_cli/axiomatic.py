@@ -15,9 +15,9 @@ of Ren et al. 2018: it commutes with the map only where the map keeps the surfac
 orientation, which intrinsic descriptors (symmetric under a left/right flip) cannot tell.
 s normalises the eigenvalue differences to unit Frobenius norm.
 
-match_shapes solves this for several sizes k0 (STARTS), refines each by ZoomOut and keeps the
-map with the highest confidence (confidence.py), which sees what the energy cannot: a map
-mirrored over part of the body turns its triangles over.
+match_shapes solves this for several energies and sizes k0 (STARTS), refines each by ZoomOut
+and keeps the map whose residuals (confidence.py) are lowest (start_score): they see what the
+energy cannot, a map that is not an isometry or that is mirrored over part of the body.
 
 Everything is plain numpy (float64); the energy and its gradient are closed-form.
 """
@@ -57,6 +57,10 @@ class Start:
         return dict(k0=self.k0, wks_eigenpairs=self.n_eig, descriptor_step=self.step, weights=list(self.weights))
 
 
+# start_score's weights of the log residuals (confidence.py), chosen on the validation pairs of
+# bench/zoomout_starts.py: the confidence's own weights put most on the orientation residual,
+# which ranks the maps of one pair worse than the orthogonality and area residuals do
+START_WEIGHTS = dict(orthogonality=1.0, area=1.0, bijectivity=1.0, orientation=0.25)
 # the second energy: WKS from 128 eigenpairs (every 2nd of 100 energies: 50 channels), Laplacian and
 # descriptor commutativity ten times as strong; it fails on other pairs than the first
 WIDE = dict(n_eig=128, step=2, weights=(1.0, 0.1, 1.0, 1.0))
@@ -247,10 +251,20 @@ def refine(C_ba, s_a: SpectralData, s_b: SpectralData, sub_a, sub_b, k_final: in
 
 def map_score(shape_a, shape_b, p2p_ab, p2p_ba) -> float:
     """The confidence (confidence.py) of the maps p2p_ab, p2p_ba between two
-    spectral.SpectralShape: how a start is chosen, with no ground truth."""
+    spectral.SpectralShape."""
     from . import confidence
 
     return confidence.score(confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba))
+
+
+def start_score(residuals: dict) -> float:
+    """How match_shapes ranks the maps of one pair's starts (higher: kept), from their
+    confidence.residuals: minus the START_WEIGHTS-weighted sum of the log residuals, as in the
+    confidence's model but weighted for telling a pair's maps apart (docs/axiomatic.md)."""
+    from . import confidence
+
+    w = np.array([START_WEIGHTS[n] for n in confidence.WEIGHTS])
+    return -float(confidence.features(residuals) @ w)
 
 
 def _as_start(spec) -> "Start":
@@ -264,7 +278,7 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     starts: Start specs or sizes k0 (an int: one start) [STARTS]. Each start is solved
     (solve_fmap) and refined by ZoomOut both ways on farthest-point samples up to k_final
     (zoomout_sampled); of these maps the one whose full-resolution nearest-neighbour maps have
-    the highest confidence (map_score) is kept. weights, when given, replace every start's.
+    the highest start_score is kept. weights, when given, replace every start's.
     The kept map's final maps come from the entropic transport plan (maps.sinkhorn_maps), or
     are the nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
     import torch
@@ -277,13 +291,20 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     sub_b = farthest_points(shape_b.vertices, samples)
     starts = STARTS if starts is None else starts
     starts = [_as_start(starts)] if np.isscalar(starts) or isinstance(starts, Start) else [_as_start(k) for k in starts]
+    from . import confidence
+
     best, tried = None, []
     for n, spec in enumerate(starts):
         C0, info = solve_fmap(s_a, s_b, k0=spec.k0, weights=weights or spec.weights, n_eig=spec.n_eig,
                               step=spec.step, orient=orient, mask=spec.mask)
         C_ba, p2p_ab, p2p_ba = refine(C0, s_a, s_b, sub_a, sub_b, k_final, step)
-        score = map_score(shape_a, shape_b, p2p_ab, p2p_ba) if len(starts) > 1 else None
-        tried.append(dict(spec.describe(), confidence=None if score is None else round(score, 4)))
+        score = None
+        if len(starts) > 1:
+            res = confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba)
+            score = start_score(res)
+            tried.append(dict(spec.describe(), score=round(score, 4), confidence=round(confidence.score(res), 4)))
+        else:
+            tried.append(dict(spec.describe(), score=None, confidence=None))
         if best is None or score > best[0]:
             best = (score, C_ba, p2p_ab, p2p_ba, dict(info, start=n))
     _, C_ba, p2p_ab, p2p_ba, info = best
