@@ -37,13 +37,31 @@ GRID = {f"{e}k{k}": ax.Start(k, **kw) for e, kw in ENERGIES.items() for k in SIZ
 FAMILIES = {
     "D1W1 k20,25,30 (before)": ["D1W1k20", "D1W1k25", "D1W1k30"],
     "D1W1 k20-35": [f"D1W1k{k}" for k in SIZES],
-    "D1W1 + D2W2, k20-35 (shipped)": [f"{e}k{k}" for e in ("D1W1", "D2W2") for k in SIZES],
+    "D1W1 + D2W2, k20-35": [f"{e}k{k}" for e in ("D1W1", "D2W2") for k in SIZES],
     "all four energies, k20,30": [f"{e}k{k}" for e in ENERGIES for k in (20, 30)],
     "all four energies, k25,35": [f"{e}k{k}" for e in ENERGIES for k in (25, 35)],
     "D1W1 + D1W2, k20-35": [f"{e}k{k}" for e in ("D1W1", "D1W2") for k in SIZES],
     "all four energies, k30": [f"{e}k30" for e in ENERGIES],
     "all 16": list(GRID),
 }
+
+
+NAMES = {spec: name for name, spec in GRID.items()}
+# the shipped rule: axiomatic.STARTS in order, stopping at axiomatic.STOP_SCORE from the
+# axiomatic.MIN_STARTS-th start on; rows "STOP" try other thresholds
+SHIPPED = [NAMES[s] for s in ax.STARTS]
+STOPS = (None, 9.0, 9.2, ax.STOP_SCORE, 9.6)
+
+
+def kept(row, names, key, stop=None, min_starts=ax.MIN_STARTS):
+    """(error of the start kept, starts tried) as match_shapes keeps one, stopping early at stop."""
+    best, n = None, 0
+    for n, c in enumerate(names, 1):
+        if best is None or key(row[c]) < best[0]:
+            best = (key(row[c]), row[c]["err"])
+        if stop is not None and n >= min_starts and ax.start_score(row[c]["resid"]) >= stop:
+            break
+    return best[1], n
 
 
 def measure(pair, cache):
@@ -85,17 +103,24 @@ def table(results, files, pick="score"):
     key = pick_key(pick)
     lines = ["| starts | n | " + " | ".join(os.path.basename(f) for f in files) + " | all | one person | two | > 5 | s / pair |",
              "|---|---|" + "---|" * (len(files) + 5)]
-    for fam, names in FAMILIES.items():
+    fams = [(n, names, None) for n, names in FAMILIES.items()]
+    if pick == "score":
+        fams += [(f"all 16 in STARTS order, stop at score {t} from start {ax.MIN_STARTS}"
+                  + (" (shipped)" if t == ax.STOP_SCORE else ""), SHIPPED, t) for t in STOPS if t is not None]
+    lines[0] = lines[0].replace("| s / pair |", "| starts tried | s / pair (mean) |")
+    lines[1] += "---|"
+    for fam, names, stop in fams:
         cells, every = [], []
         for f in files:
             rows = results.get(os.path.basename(f), {})
-            errs = [min((key(r[c]), r[c]["err"]) for c in names)[1] for r in rows.values()]
-            cells.append(f"{np.mean(errs):.2f}" if errs else "-")
-            every += [(k, e, sum(r[c]["sec"] for c in names)) for (k, r), e in zip(rows.items(), errs)]
+            out = [kept(r, names, key, stop) for r in rows.values()]
+            cells.append(f"{np.mean([e for e, _ in out]):.2f}" if out else "-")
+            every += [(k, e, sum(r[c]["sec"] for c in names[:m]), m) for (k, r), (e, m) in zip(rows.items(), out)]
         e = np.array([x[1] for x in every])
-        one = np.array([int(k.split()[0][-3:]) // 10 == int(k.split()[1][-3:]) // 10 for k, _, _ in every])
+        one = np.array([int(k.split()[0][-3:]) // 10 == int(k.split()[1][-3:]) // 10 for k, *_ in every])
         lines.append(f"| {fam} | {len(names)} | " + " | ".join(cells) + f" | {e.mean():.2f} | {e[one].mean():.2f} | "
-                     f"{e[~one].mean():.2f} | {(e > 5).sum()} | {np.median([x[2] for x in every]):.1f} |")
+                     f"{e[~one].mean():.2f} | {(e > 5).sum()} | {np.mean([x[3] for x in every]):.1f} | "
+                     f"{np.mean([x[2] for x in every]):.1f} |")
     return "\n".join(lines)
 
 

@@ -54,6 +54,15 @@ def test_the_start_kept_has_the_highest_score(humans):
     assert info["k0"] == info["starts"][int(np.argmax(scores))]["k0"]
 
 
+def test_the_search_stops_at_a_good_enough_start(humans):
+    a, b = humans
+    kw = dict(starts=(20, 25, 30), k_final=60)
+    _, _, _, info = axiomatic.match_shapes(a, b, stop_score=-np.inf, min_starts=2, **kw)
+    assert len(info["starts"]) == 2 and info["starts_left"] == 1
+    _, _, _, info = axiomatic.match_shapes(a, b, stop_score=None, **kw)
+    assert len(info["starts"]) == 3 and info["starts_left"] == 0
+
+
 def test_start_score_prefers_lower_residuals():
     good = dict(orthogonality=0.2, area=0.1, bijectivity=0.01, orientation=0.01)
     for name in good:

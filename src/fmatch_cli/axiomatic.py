@@ -61,12 +61,19 @@ class Start:
 # bench/zoomout_starts.py: the confidence's own weights put most on the orientation residual,
 # which ranks the maps of one pair worse than the orthogonality and area residuals do
 START_WEIGHTS = dict(orthogonality=1.0, area=1.0, bijectivity=1.0, orientation=0.25)
-# the second energy: WKS from 128 eigenpairs (every 2nd of 100 energies: 50 channels), Laplacian and
-# descriptor commutativity ten times as strong; it fails on other pairs than the first
+# the wide energy: WKS from 128 eigenpairs (every 2nd of 100 energies: 50 channels), Laplacian and
+# descriptor commutativity ten times as strong; it fails on other pairs than the light one
 WIDE = dict(n_eig=128, step=2, weights=(1.0, 0.1, 1.0, 1.0))
 START_SIZES = (20, 25, 30, 35)
-# chosen on 60 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
-STARTS = tuple(Start(k0) for k0 in START_SIZES) + tuple(Start(k0, **WIDE) for k0 in START_SIZES)
+# chosen on 60 FAUST_r validation pairs of training shapes (docs/axiomatic.md): the light and the
+# wide energy at each size first, then the two mixed ones (light descriptors with the strong
+# weights, wide descriptors with the light weights); match_shapes stops at the first start,
+# from the MIN_STARTS-th on, whose start_score reaches STOP_SCORE
+STARTS = (tuple(s for k0 in START_SIZES for s in (Start(k0), Start(k0, **WIDE)))
+          + tuple(s for k0 in START_SIZES for s in (Start(k0, weights=WIDE["weights"]),
+                                                    Start(k0, n_eig=WIDE["n_eig"], step=WIDE["step"]))))
+STOP_SCORE = 9.4
+MIN_STARTS = 2
 
 
 @dataclass
@@ -272,13 +279,16 @@ def _as_start(spec) -> "Start":
 
 
 def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: int = ZOOM_STEP,
-                 samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True):
+                 samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True,
+                 stop_score: float | None = STOP_SCORE, min_starts: int = MIN_STARTS):
     """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
 
     starts: Start specs or sizes k0 (an int: one start) [STARTS]. Each start is solved
     (solve_fmap) and refined by ZoomOut both ways on farthest-point samples up to k_final
     (zoomout_sampled); of these maps the one whose full-resolution nearest-neighbour maps have
-    the highest start_score is kept. weights, when given, replace every start's.
+    the highest start_score is kept. The starts are tried in order and the search stops at the
+    first one, from the min_starts-th on, whose score reaches stop_score (None: all are tried).
+    weights, when given, replace every start's.
     The kept map's final maps come from the entropic transport plan (maps.sinkhorn_maps), or
     are the nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
     import torch
@@ -307,10 +317,13 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
             tried.append(dict(spec.describe(), score=None, confidence=None))
         if best is None or score > best[0]:
             best = (score, C_ba, p2p_ab, p2p_ba, dict(info, start=n))
+        if stop_score is not None and score is not None and n + 1 >= min_starts and score >= stop_score:
+            break
     _, C_ba, p2p_ab, p2p_ba, info = best
     if transport:
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
         points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
         p2p_ab, p2p_ba = (p.numpy() for p in sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass)))
-    info.update(starts=tried, k_final=k_final, zoomout_step=step, samples=int(len(sub_a)))
+    info.update(starts=tried, starts_left=len(starts) - len(tried), k_final=k_final, zoomout_step=step,
+                samples=int(len(sub_a)))
     return p2p_ab, p2p_ba, C_ba, info
