@@ -230,12 +230,17 @@ def _store(res_path, ds, rows) -> dict:
     if ZOOMOUT_ROW in rows:
         for name in RETIRED_ROWS:
             results[ds].pop(name, None)
-    os.makedirs(os.path.dirname(res_path), exist_ok=True)
-    tmp = f"{res_path}.{os.getpid()}.tmp"
+    _write_json(res_path, results)
+    return results
+
+
+def _write_json(path, results) -> None:
+    """results into path atomically (a temporary file renamed)."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
     with open(tmp, "w") as fh:
         json.dump(results, fh, indent=1)
-    os.replace(tmp, res_path)
-    return results
+    os.replace(tmp, path)
 
 
 def tta_policy(spec):
@@ -292,10 +297,7 @@ def main():
                 for i in range(1, row["merged_from"] + 1):
                     results[ds].pop(f"{label}, part {i}/{row['merged_from']}", None)
                 results[ds][label] = row
-        tmp = f"{res_path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as fh:
-            json.dump(results, fh, indent=1)
-        os.replace(tmp, res_path)
+        _write_json(res_path, results)
         return
     args.tta = args.tta if args.tta == "auto" else int(args.tta)
     if not os.path.isdir(args.data):

@@ -1,9 +1,8 @@
 """Which starting maps the training-free path should solve (docs/axiomatic.md).
 
 For every pair of a validation file (training shapes only), each start of a grid (two energies
-x four sizes k0, axiomatic.Start) is solved, refined by ZoomOut both ways to 200 and scored by
-the confidence (axiomatic.map_score); its nearest-neighbour map's mean geodesic error x100 is
-recorded. The tables then give, for families of starts, the error of the start that
+x four sizes k0, axiomatic.Start) is solved, refined by ZoomOut both ways to 200, and its
+nearest-neighbour map's residuals, confidence and mean geodesic error x100 are recorded. The tables then give, for families of starts, the error of the start that
 axiomatic.start_score picks (as match_shapes does) or the confidence picks, and the seconds the
 family costs per pair.
 
@@ -48,9 +47,9 @@ FAMILIES = {
 
 NAMES = {spec: name for name, spec in GRID.items()}
 # the shipped rule: axiomatic.STARTS in order, stopping at axiomatic.STOP_SCORE from the
-# axiomatic.MIN_STARTS-th start on; rows "STOP" try other thresholds
+# axiomatic.MIN_STARTS-th start on; the table also tries the other thresholds of STOPS
 SHIPPED = [NAMES[s] for s in ax.STARTS]
-STOPS = (None, 9.0, 9.2, ax.STOP_SCORE, 9.6)
+STOPS = (9.0, 9.2, ax.STOP_SCORE, 9.6)
 
 
 def kept(row, names, key, stop=None, min_starts=ax.MIN_STARTS):
@@ -82,7 +81,7 @@ def measure(pair, cache):
     row = {}
     for name, spec in GRID.items():
         t = time.perf_counter()
-        C0, _ = ax.solve_fmap(da, db, k0=spec.k0, weights=spec.weights, n_eig=spec.n_eig, step=spec.step, mask=spec.mask)
+        C0, _ = ax.solve_start(da, db, spec)
         _, p_ab, p_ba = ax.refine(C0, da, db, sub_a, sub_b, ax.K_FINAL, ax.ZOOM_STEP)
         resid = confidence.shape_residuals(sa, sb, p_ab, p_ba)
         conf = confidence.score(resid)
@@ -101,14 +100,13 @@ def pick_key(pick):
 
 def table(results, files, pick="score"):
     key = pick_key(pick)
-    lines = ["| starts | n | " + " | ".join(os.path.basename(f) for f in files) + " | all | one person | two | > 5 | s / pair |",
-             "|---|---|" + "---|" * (len(files) + 5)]
+    lines = ["| starts | n | " + " | ".join(os.path.basename(f) for f in files)
+             + " | all | one person | two | > 5 | starts tried | s / pair (mean) |",
+             "|---|---|" + "---|" * (len(files) + 6)]
     fams = [(n, names, None) for n, names in FAMILIES.items()]
     if pick == "score":
         fams += [(f"all 16 in STARTS order, stop at score {t} from start {ax.MIN_STARTS}"
-                  + (" (shipped)" if t == ax.STOP_SCORE else ""), SHIPPED, t) for t in STOPS if t is not None]
-    lines[0] = lines[0].replace("| s / pair |", "| starts tried | s / pair (mean) |")
-    lines[1] += "---|"
+                  + (" (shipped)" if t == ax.STOP_SCORE else ""), SHIPPED, t) for t in STOPS]
     for fam, names, stop in fams:
         cells, every = [], []
         for f in files:

@@ -72,12 +72,15 @@ def test_start_score_prefers_lower_residuals():
     assert np.isfinite(axiomatic.start_score(cloud))
 
 
-def test_the_score_that_chooses_a_start_rejects_the_mirrored_map(humans):
-    """map_score sees what the descriptors cannot: the left/right mirror of the true map (an
-    isometry too) scores far below the true map."""
+def test_the_confidence_rejects_the_mirrored_map(humans):
+    """The residuals see what the descriptors cannot: the left/right mirror of the true map (an
+    isometry too) has a confidence far below the true map's."""
+    from fmatch_cli import confidence
+
     a, b = humans
     same, mirror = np.arange(len(a.vertices)), mirror_map(a)
-    true, flipped = axiomatic.map_score(a, b, same, same), axiomatic.map_score(a, b, mirror, mirror)
+    score = lambda p2p: confidence.score(confidence.shape_residuals(a, b, p2p, p2p))
+    true, flipped = score(same), score(mirror)
     assert flipped < 0.5 * true, (true, flipped)
 
 

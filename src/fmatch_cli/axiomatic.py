@@ -256,14 +256,6 @@ def refine(C_ba, s_a: SpectralData, s_b: SpectralData, sub_a, sub_b, k_final: in
     return C_ba, p2p_ab.numpy(), p2p_ba.numpy()
 
 
-def map_score(shape_a, shape_b, p2p_ab, p2p_ba) -> float:
-    """The confidence (confidence.py) of the maps p2p_ab, p2p_ba between two
-    spectral.SpectralShape."""
-    from . import confidence
-
-    return confidence.score(confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba))
-
-
 def start_score(residuals: dict) -> float:
     """How match_shapes ranks the maps of one pair's starts (higher: kept), from their
     confidence.residuals: minus the START_WEIGHTS-weighted sum of the log residuals, as in the
@@ -276,6 +268,12 @@ def start_score(residuals: dict) -> float:
 
 def _as_start(spec) -> "Start":
     return spec if isinstance(spec, Start) else Start(int(spec))
+
+
+def solve_start(s_a: SpectralData, s_b: SpectralData, spec: Start, orient: bool = True, weights=None):
+    """solve_fmap for one Start (weights, when given, replace the spec's): (C_ba (k0, k0), info)."""
+    return solve_fmap(s_a, s_b, k0=spec.k0, weights=weights or spec.weights, n_eig=spec.n_eig, step=spec.step,
+                      orient=orient, mask=spec.mask)
 
 
 def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: int = ZOOM_STEP,
@@ -293,6 +291,7 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     are the nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
     import torch
 
+    from . import confidence
     from .maps import sinkhorn_maps, spectral_points
 
     s_a, s_b = spectral_data(shape_a, orient), spectral_data(shape_b, orient)
@@ -301,12 +300,9 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     sub_b = farthest_points(shape_b.vertices, samples)
     starts = STARTS if starts is None else starts
     starts = [_as_start(starts)] if np.isscalar(starts) or isinstance(starts, Start) else [_as_start(k) for k in starts]
-    from . import confidence
-
     best, tried = None, []
     for n, spec in enumerate(starts):
-        C0, info = solve_fmap(s_a, s_b, k0=spec.k0, weights=weights or spec.weights, n_eig=spec.n_eig,
-                              step=spec.step, orient=orient, mask=spec.mask)
+        C0, info = solve_start(s_a, s_b, spec, orient, weights)
         C_ba, p2p_ab, p2p_ba = refine(C0, s_a, s_b, sub_a, sub_b, k_final, step)
         score = None
         if len(starts) > 1:
