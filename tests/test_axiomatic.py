@@ -39,6 +39,18 @@ def test_beats_the_old_baseline(humans):
     assert error(a, p2p_ba) < 0.5 * old
 
 
+def test_sinkhorn_zoomout_refines_the_kept_map(humans):
+    """Refining the kept map by Sinkhorn ZoomOut (the default) beats reading the transport plan
+    of its C_ba once (rezoom_start None); measured rest -> run01: 0.00178 -> 0.00127."""
+    a, b = humans
+    once_ab, once_ba, _, info = axiomatic.match_shapes(a, b, rezoom_start=None)
+    assert "rezoom_start" not in info
+    p2p_ab, p2p_ba, C_ba, info = axiomatic.match_shapes(a, b)
+    assert info["rezoom_start"] == axiomatic.REZOOM_START and C_ba.shape == (200, 200)
+    assert error(b, p2p_ab) < 0.85 * error(b, once_ab)
+    assert error(a, p2p_ba) < 0.85 * error(a, once_ba)
+
+
 def mirror_map(shape):
     """The rest pose's left/right self-map (x -> -x), vertex to nearest vertex."""
     from scipy.spatial import cKDTree

@@ -133,6 +133,24 @@ class TestZoomoutBoth(unittest.TestCase):
         self.assertLess(self.err(plan_ab), 0.9 * self.err(near_ab))
         self.assertLess(self.err(plan_ba), 0.9 * self.err(near_ba))
 
+    def test_transport_plan_at_every_size(self):
+        """Sinkhorn ZoomOut (the plan's maps at every size) keeps the identity and repairs the
+        scrambled maps about as well as the plan at the end only (random errors; its gain is on
+        maps between two poses, test_axiomatic)."""
+        o = self.ops
+        ident = torch.arange(o.n)
+        every = dict(mass_a=o.mass, mass_b=o.mass, transport_every=True)
+        p2p_ab, p2p_ba, _ = self.run_both(ident, ident, **every)
+        self.assertLess(self.err(p2p_ab), 0.05)
+        self.assertLess(self.err(p2p_ba), 0.05)
+        maps = self.scrambled_maps()
+        end_ab, end_ba, _ = self.run_both(*maps, mass_a=o.mass, mass_b=o.mass)
+        all_ab, all_ba, _ = self.run_both(*maps, **every)
+        # measured: scrambled 26.1; plan at the end 1.27 / 1.21, at every size 1.33 / 1.26
+        self.assertLess(self.err(all_ab), 1.1 * self.err(end_ab))
+        self.assertLess(self.err(all_ba), 1.1 * self.err(end_ba))
+        self.assertFalse(torch.equal(all_ab, end_ab))
+
 
 if __name__ == "__main__":
     unittest.main()

@@ -74,6 +74,8 @@ STARTS = (tuple(s for k0 in START_SIZES for s in (Start(k0), Start(k0, **WIDE)))
                                                     Start(k0, n_eig=WIDE["n_eig"], step=WIDE["step"]))))
 STOP_SCORE = 9.4
 MIN_STARTS = 2
+REZOOM_START = 50  # the kept map's Sinkhorn ZoomOut: from this many eigenfunctions ...
+REZOOM_STEP = 20   # ... to K_FINAL, this many more at each size
 
 
 @dataclass
@@ -278,7 +280,8 @@ def solve_start(s_a: SpectralData, s_b: SpectralData, spec: Start, orient: bool 
 
 def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: int = ZOOM_STEP,
                  samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True,
-                 stop_score: float | None = STOP_SCORE, min_starts: int = MIN_STARTS):
+                 stop_score: float | None = STOP_SCORE, min_starts: int = MIN_STARTS,
+                 rezoom_start: int | None = REZOOM_START, rezoom_step: int = REZOOM_STEP):
     """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
 
     starts: Start specs or sizes k0 (an int: one start) [STARTS]. Each start is solved
@@ -287,12 +290,15 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     the highest start_score is kept. The starts are tried in order and the search stops at the
     first one, from the min_starts-th on, whose score reaches stop_score (None: all are tried).
     weights, when given, replace every start's.
-    The kept map's final maps come from the entropic transport plan (maps.sinkhorn_maps), or
-    are the nearest neighbours without transport, as for a partial A whose area cannot cover all of B."""
+    With transport, the kept map is refined once more at full resolution by Sinkhorn ZoomOut
+    (maps.zoomout_both, the maps at every size read from the entropic transport plan) from
+    rezoom_start eigenfunctions to k_final by rezoom_step (rezoom_start None, or a shape over
+    maps.MAX_TARGETS vertices: only the final maps are the plan's); without transport (a partial A whose
+    area cannot cover all of B) its maps are the nearest neighbours."""
     import torch
 
     from . import confidence
-    from .maps import sinkhorn_maps, spectral_points
+    from .maps import MAX_TARGETS, sinkhorn_maps, spectral_points, zoomout_both
 
     s_a, s_b = spectral_data(shape_a, orient), spectral_data(shape_b, orient)
     k_final = int(min(k_final, s_a.evals.shape[0], s_b.evals.shape[0]))
@@ -316,10 +322,16 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
         if stop_score is not None and score is not None and n + 1 >= min_starts and score >= stop_score:
             break
     _, C_ba, p2p_ab, p2p_ba, info = best
-    if transport:
-        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+    if transport and (rezoom_start is None or max(len(s_a.mass), len(s_b.mass)) > MAX_TARGETS):
         points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
         p2p_ab, p2p_ba = (p.numpy() for p in sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass)))
+    elif transport:
+        out = zoomout_both(torch.as_tensor(p2p_ab), torch.as_tensor(p2p_ba), t(shape_a.evecs), t(shape_b.evecs),
+                           t(shape_a.evecs_trans), t(shape_b.evecs_trans), min(rezoom_start, k_final), k_final,
+                           step=rezoom_step, mass_a=t(shape_a.mass), mass_b=t(shape_b.mass), transport_every=True)
+        p2p_ab, p2p_ba, C_ba = out[0].numpy(), out[1].numpy(), out[2].numpy().astype(np.float64)
+        info.update(rezoom_start=int(min(rezoom_start, k_final)), rezoom_step=int(rezoom_step))
     info.update(starts=tried, starts_left=len(starts) - len(tried), k_final=k_final, zoomout_step=step,
                 samples=int(len(sub_a)))
     return p2p_ab, p2p_ba, C_ba, info

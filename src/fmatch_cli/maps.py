@@ -283,7 +283,7 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
 
 def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b, k_start: int, k_final: int,
                  step: int = 80, faces_a=None, faces_b=None, max_targets: int = MAX_TARGETS,
-                 emb_a=None, emb_b=None, mass_a=None, mass_b=None):
+                 emb_a=None, emb_b=None, mass_a=None, mass_b=None, transport_every: bool = False):
     """Bidirectional ZoomOut from both point maps. At each size k (k_start, k_start + step, ...,
     k_final) the maps' functional maps, C_ba from p2p_ab and C_ab from p2p_ba, are averaged to
     C_ba = (C_ba + C_ab^T) / 2 (on an isometry both are orthogonal and C_ab = C_ba^T), and the
@@ -292,7 +292,9 @@ def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b,
     than max_targets (faces given), a subset search with descent over its edges each way.
     mass_a, mass_b (vertex areas): given, the final maps are read from the entropic transport
     plan between the final points (sinkhorn_maps) instead of nearest neighbours (not for
-    shapes over max_targets). Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
+    shapes over max_targets); with transport_every, the maps at every size are (Sinkhorn
+    ZoomOut: each functional map is fitted to maps that spread A's area evenly over B).
+    Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
     n_a, n_b = evecs_a.shape[0], evecs_b.shape[0]
     large_a, large_b = searches_subset(n_a, faces_a, max_targets), searches_subset(n_b, faces_b, max_targets)
     nbrs_a = neighbours(faces_a, n_a) if large_a else None
@@ -305,7 +307,7 @@ def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b,
         if large_a or large_b:
             p2p_ab = search(points_a, points_b, faces_b, max_targets, nbrs_b)
             p2p_ba = search(points_b, points_a, faces_a, max_targets, nbrs_a)
-        elif k >= k_final and mass_a is not None:
+        elif mass_a is not None and (k >= k_final or transport_every):
             p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, mass_a, mass_b)
         else:
             p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
