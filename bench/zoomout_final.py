@@ -121,10 +121,11 @@ def main():
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--part", default="1/1", help="I/N: every N-th pair from the I-th (1-based)")
     ap.add_argument("--table", action="store_true", help="print the table of the stored results only")
+    ap.add_argument("--out", default=RESULTS, help="results file [bench/results/zoomout_final.json]")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"no data at {args.data} (set --data or FMATCH_DATA)")
-    res = json.load(open(RESULTS)) if os.path.exists(RESULTS) else {}
+    res = json.load(open(args.out)) if os.path.exists(args.out) else {}
     if not args.table:
         import torch
 
@@ -136,9 +137,9 @@ def main():
             if j % n != i - 1 or key in res:
                 continue
             row = measure(a, b, ga, gb, args.cache_dir)
-            res = json.load(open(RESULTS)) if os.path.exists(RESULTS) else {}  # other parts may have written
+            res = json.load(open(args.out)) if os.path.exists(args.out) else {}  # other parts may have written
             res[key] = row
-            _write_json(RESULTS, res)
+            _write_json(args.out, res)
             print(key, f"plan {row['plan']:.2f}, zoom 50/20 {row['zoom 50/20']:.2f}", flush=True)
     print(table(res))
 
