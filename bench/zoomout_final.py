@@ -109,7 +109,8 @@ def table(res: dict) -> str:
     for n in names:
         e = np.array([r[n] for r in rows])
         sec = np.mean([r.get("seconds " + n, np.nan) for r in rows])
-        out.append(f"| {n} | {e.mean():.2f} | {np.median(e):.2f} | {e[good].mean():.2f} | {e[~good].mean():.2f} | "
+        part = lambda x: f"{x.mean():.2f}" if len(x) else "-"
+        out.append(f"| {n} | {e.mean():.2f} | {np.median(e):.2f} | {part(e[good])} | {part(e[~good])} | "
                    f"{int((e - base > 0.3).sum())} | {'-' if np.isnan(sec) else f'{sec:.1f}'} |")
     return "\n".join(out)
 
