@@ -293,8 +293,8 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     With transport, the kept map is refined once more at full resolution by Sinkhorn ZoomOut
     (maps.zoomout_both, the maps at every size read from the entropic transport plan) from
     rezoom_start eigenfunctions to k_final by rezoom_step (rezoom_start None, or a shape over
-    maps.MAX_TARGETS vertices: only the final maps are the plan's); without transport (a partial A whose
-    area cannot cover all of B) its maps are the nearest neighbours."""
+    maps.MAX_TARGETS vertices: only the final maps are the plan's); without transport (a
+    partial A whose area cannot cover all of B) its maps are the nearest neighbours."""
     import torch
 
     from . import confidence
