@@ -7,9 +7,10 @@ then given each final step below and the mean geodesic error x100 of its map A -
     plan         the transport plan of the kept C_ba (maps.sinkhorn_maps; the step before 0.7)
     nn_iters     5 full-resolution ZoomOut iterations at 200 (nearest neighbours), then the plan
     plan_iters   5 iterations at 200 whose maps are the plan's
-    zoom K/S     Sinkhorn ZoomOut: from the kept maps' functional map at K eigenfunctions to 200,
-                 S more at each size, the maps at every size the plan's (maps.zoomout_both with
-                 transport_every; K 50, S 20 ships); eps E: the plan's entropy scale
+    zoom K/S     Sinkhorn ZoomOut from the kept nearest-neighbour maps, as match_shapes runs it:
+                 their functional map at K eigenfunctions grown to 200, S more at each size, the
+                 maps at every size the plan's (maps.zoomout_both with transport_every; K 50, S 20
+                 ships); eps E: the plan's entropy scale instead of maps.SINKHORN_EPS
     ground truth the plan of the least-squares C_ba of the true correspondence (a bound)
 
     python bench/zoomout_final.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
@@ -84,11 +85,15 @@ def measure(path_a, path_b, gt_a, gt_b, cache_dir=None) -> dict:
         q = plan(fit(*q))
     steps["plan_iters"] = q
     row["seconds plan_iters"] = time.perf_counter() - t
-    for k, s, eps in ZOOMS:
+    for k, s, eps in ZOOMS:  # from the kept start's nearest-neighbour maps, as match_shapes
         t = time.perf_counter()
-        q = steps["plan"]
-        for kk in list(range(k, 200, s)) + [200]:
-            q = plan(fit(*q, kk), eps)
+        if eps == M.SINKHORN_EPS:
+            q = M.zoomout_both(nn_ab, nn_ba, ea, eb, eta, etb, k, 200, step=s, mass_a=ma, mass_b=mb,
+                               transport_every=True)[:2]
+        else:  # zoomout_both with another entropy for the plan
+            q = (nn_ab, nn_ba)
+            for kk in list(range(k, 200, s)) + [200]:
+                q = plan(fit(*q, kk), eps)
         name = zoom_name(k, s, eps)
         steps[name] = q
         row["seconds " + name] = time.perf_counter() - t
