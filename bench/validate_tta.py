@@ -5,9 +5,12 @@ steps, per pair, for each scope; the data the adaptive rule's thresholds are cho
         [--scopes last,head] [--steps 60] [--eval-at 0,5,10,20,30,45,60]
 
 A group is PAIRS:MODEL: bench/val_pairs/PAIRS.txt (its dataset from the name's prefix) matched
-with the shipped MODEL. For each pair and scope the model is adapted for --steps steps from the
-trained weights; at each --eval-at step the map is made with the default refinement and its mean
-geodesic error (x100) recorded. Writes bench/results/tta_validation.json (curves, and a summary of
+with MODEL, a shipped model's name or a checkpoint file. A scope is last, head or all, with an
+optional learning rate (all@3e-4; default 1e-3). For each pair and scope the model is adapted for
+--steps steps from the trained weights; at each --eval-at step the map is made with the default
+refinement and its mean geodesic error (x100) recorded. --part I/N takes every N-th pair (one
+process each, each with its own --out); --summary A.json B.json ... prints the replayed rule
+on their curves put together. Writes bench/results/tta_validation.json (curves, and a summary of
 the adaptive rule replayed on them) and prints the summary (docs/tta.md quotes it).
 """
 from __future__ import annotations
@@ -29,7 +32,7 @@ from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, TTAStage, network_p2p  # noqa: E402
+from fmatch_cli.match import Matcher, TTAPolicy, TTAStage, network_p2p, shard  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 
 
@@ -55,7 +58,7 @@ def save(path, results):
     os.replace(path + ".tmp", path)
 
 
-def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
+def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
     """{'loss': [per step], 'error': {step: error x100}, 'step_seconds': mean}."""
     import torch
 
@@ -66,7 +69,7 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo):
     name, _, ops_a, ops_b, _ = choose_model(matcher.models, ops_a, ops_b)  # a canonical-pose model's frames
     gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
     tuned = copy.deepcopy(matcher.models[name]).train()
-    stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, 1e-3, torch.Generator().manual_seed(0))
+    stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, lr, torch.Generator().manual_seed(0))
     losses, errors, spent = [], {}, 0.0
     for t in range(steps + 1):
         if t in eval_at:
@@ -105,9 +108,35 @@ def replay(curves_by_scope, policy):
     return out
 
 
+def _err(curve, t):
+    return curve["error"][str(t)] if str(t) in curve["error"] else curve["error"][t]
+
+
+POLICIES = {"auto (default)": TTAPolicy()}
+
+
+def merged(paths) -> dict:
+    """The curves of several result files (parts of one run), group by group and scope by scope."""
+    out = {}
+    for path in paths:
+        with open(path) as fh:
+            for group, by_scope in json.load(fh).items():
+                for scope, rec in by_scope.items():
+                    mine = out.setdefault(group, {}).setdefault(scope, dict(steps=rec["steps"], curves=[]))
+                    mine["curves"] += rec["curves"]
+    return out
+
+
 def summary(results, policies):
-    """Mean error and steps of each policy on each group (printed)."""
+    """Printed: each scope's mean error at each recorded step, and each policy's mean error and
+    steps, on each group."""
     for group, by_scope in results.items():
+        for scope, rec in by_scope.items():
+            curves = rec["curves"]
+            steps = sorted({int(t) for c in curves for t in c["error"]})
+            errs = "  ".join(f"{t}:{statistics.mean(_err(c, t) for c in curves):.2f}" for t in steps)
+            print(f"{group:18s} {scope:10s} {len(curves)} pairs  {errs}  "
+                  f"({statistics.mean(c['step_seconds'] for c in curves):.2f} s/step)", flush=True)
         if "last" not in by_scope:
             continue
         for name, policy in policies.items():
@@ -125,32 +154,39 @@ def main():
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--eval-at", default="0,5,10,20,30,45,60")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "tta_validation.json"))
+    ap.add_argument("--part", default=None, help="I/N: every N-th pair, from the I-th")
+    ap.add_argument("--summary", nargs="+", default=None, help="JSON files to replay the rule on, together")
     args = ap.parse_args()
+    if args.summary:
+        summary(merged(args.summary), POLICIES)
+        return
     results = start(args)
     eval_at = {int(x) for x in args.eval_at.split(",")}
     matchers, geo = {}, {}
-    for scope in args.scopes.split(","):  # every group with the cheap scope first
+    for scope_lr in args.scopes.split(","):  # every group with the cheap scope first
+        scope, _, lr = scope_lr.partition("@")
         for group in args.groups.split(","):
             pairs_name, model = group.split(":")
             if model not in matchers:
                 matchers[model] = Matcher(model, tta=0)
-            pairs = val_pairs(args.data, os.path.join(HERE, "val_pairs", pairs_name + ".txt"))
+            pairs = shard(val_pairs(args.data, os.path.join(HERE, "val_pairs", pairs_name + ".txt")), args.part)
             curves = []
             for n, (a, b, ga, gb) in enumerate(pairs):
                 if b not in geo:
                     mb = load_mesh(b)
                     geo[b] = GeodesicDistances(_orig_verts(mb), mb.kept[mb.faces])
-                c = pair_curve(matchers[model], a, b, ga, gb, scope, args.steps, eval_at, geo[b])
+                c = pair_curve(matchers[model], a, b, ga, gb, scope, args.steps, eval_at, geo[b], float(lr or 1e-3))
                 c["pair"] = [os.path.basename(a), os.path.basename(b)]
                 curves.append(c)
                 errs = " ".join(f"{t}:{e:.2f}" for t, e in sorted(c["error"].items()))
-                print(f"  [{group} {scope}] {n + 1}/{len(pairs)} loss {c['loss'][0]:.1f} -> {c['loss'][-1]:.1f}; "
+                print(f"  [{group} {scope_lr}] {n + 1}/{len(pairs)} loss {c['loss'][0]:.1f} -> {c['loss'][-1]:.1f}; "
                       f"{errs} ({c['step_seconds']:.2f} s/step)", flush=True)
-            results.setdefault(group, {})[scope] = dict(steps=args.steps, curves=curves)
+            results.setdefault(group, {})[scope_lr] = dict(steps=args.steps, curves=curves)
             for t in sorted(eval_at):
-                print(f"{group} {scope} step {t}: mean error "
+                print(f"{group} {scope_lr} step {t}: mean error "
                       f"{statistics.mean(c['error'][t] for c in curves):.2f}", flush=True)
             save(args.out, results)
+    summary(results, POLICIES)
 
 if __name__ == "__main__":
     main()
