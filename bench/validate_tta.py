@@ -32,7 +32,7 @@ from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, TTAPolicy, TTAStage, network_p2p, shard  # noqa: E402
+from fmatch_cli.match import Matcher, TTAPolicy, TTAStage, map_confidence, network_p2p, shard  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 
 
@@ -59,30 +59,33 @@ def save(path, results):
 
 
 def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
-    """{'loss': [per step], 'error': {step: error x100}, 'step_seconds': mean}."""
+    """{'loss': [per step], 'error': {step: error x100}, 'confidence': {step: the map's confidence
+    and residuals (match.map_confidence)}, 'step_seconds': mean}."""
     import torch
 
     from fmatch_cli.model_choice import choose_model
 
-    mesh_a, _, ops_a, _ = matcher._shape(a)
-    mesh_b, _, ops_b, _ = matcher._shape(b)
+    mesh_a, shape_a, ops_a, _ = matcher._shape(a)
+    mesh_b, shape_b, ops_b, _ = matcher._shape(b)
     name, _, ops_a, ops_b, _ = choose_model(matcher.models, ops_a, ops_b)  # a canonical-pose model's frames
     gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
     tuned = copy.deepcopy(matcher.models[name]).train()
     stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, lr, torch.Generator().manual_seed(0))
-    losses, errors, spent = [], {}, 0.0
+    losses, errors, confs, spent = [], {}, {}, 0.0
     for t in range(steps + 1):
         if t in eval_at:
             with torch.no_grad():
                 F_a, F_b = stage.features()
-                p2p = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces)[0]
-            p2p = to_original(p2p.cpu().numpy(), mesh_a, mesh_b)
+                p2p, _, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces)
+            p2p = p2p.cpu().numpy()
+            confs[t] = map_confidence(shape_a, shape_b, p2p, None if p2p_ba is None else p2p_ba.cpu().numpy())
+            p2p = to_original(p2p, mesh_a, mesh_b)
             errors[t] = float(geodesic_errors(None, None, p2p, gta, gtb, geo=geo).mean() * 100)
         if t < steps:
             t0 = time.perf_counter()
             losses.append(stage.step())
             spent += time.perf_counter() - t0
-    return dict(loss=losses, error=errors, step_seconds=spent / max(steps, 1))
+    return dict(loss=losses, error=errors, confidence=confs, step_seconds=spent / max(steps, 1))
 
 
 def replay(curves_by_scope, policy):
