@@ -96,10 +96,10 @@ def replay(curves_by_scope, policy):
     from fmatch_cli.match import loss_plateau
 
     out = []
-    near = curves_by_scope["last"]["curves"]
+    near = curves_by_scope[policy.near_scope]["curves"]
     far = curves_by_scope.get(policy.far_scope, {}).get("curves")
     for i, c in enumerate(near):
-        scope, budget = "last", policy.max_steps
+        scope, budget = policy.near_scope, policy.max_steps
         if c["loss"][0] > policy.far_loss and far is not None:
             scope, budget, c = policy.far_scope, policy.far_max_steps, far[i]
         losses = c["loss"][:1]
@@ -140,9 +140,9 @@ def summary(results, policies):
             errs = "  ".join(f"{t}:{statistics.mean(_err(c, t) for c in curves):.2f}" for t in steps)
             print(f"{group:18s} {scope:10s} {len(curves)} pairs  {errs}  "
                   f"({statistics.mean(c['step_seconds'] for c in curves):.2f} s/step)", flush=True)
-        if "last" not in by_scope:
-            continue
         for name, policy in policies.items():
+            if policy.near_scope not in by_scope:
+                continue
             rows = replay(by_scope, policy)
             print(f"{group:18s} {name:40s} error {statistics.mean(r[2] for r in rows):6.2f}  "
                   f"steps {statistics.mean(r[0] for r in rows):5.1f}  "

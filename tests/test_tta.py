@@ -105,6 +105,17 @@ class TestAdaptiveTTA(unittest.TestCase):
         for n, p in tuned.net.blocks[0].named_parameters():  # the first blocks did not adapt
             self.assertTrue(torch.equal(p, first[n]), n)
 
+    def test_near_scope_adapts_every_weight_below_the_far_loss(self):
+        policy = TTAPolicy(window=5, min_drop=0.01, max_steps=6, far_loss=math.inf, near_scope="all")
+        tuned, _, info = self.adapt(1, 2, policy)
+        self.assertEqual((info["tta_scope"], info["tta_steps"]), ("all", 6))
+        ref = copy.deepcopy(self.model)
+        with torch.no_grad():
+            ref.features(self.ops[1])  # a forward pass clamps the diffusion times in place
+        first = dict(ref.net.blocks[0].named_parameters())
+        changed = [n for n, p in tuned.net.blocks[0].named_parameters() if not torch.equal(p, first[n])]
+        self.assertTrue(changed)  # the first block adapted too
+
     def test_matcher_records_the_rule_and_the_trained_weights_stay(self):
         m = Matcher(self.model_path, cache_dir=self.cache, sample=200,
                     tta_policy=TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf))

@@ -70,17 +70,19 @@ class TTAPolicy:
     """The adaptive TTA rule (docs/tta.md; thresholds chosen on validation pairs of training shapes).
 
     The first loss (of the trained weights) says how far the pair is from what the model was
-    trained on. Below far_loss the output layer and solver adapt (scope "last"); above it the
-    last block too (far_scope). Either way adaptation goes on while the loss falls: it stops
-    when the mean loss of the last `window` steps is less than min_drop (relative) below the
-    mean of the `window` steps before (loss_plateau), or at the scope's step budget."""
+    trained on. Below far_loss near_scope adapts (by default the output layer and solver,
+    scope "last"); above it far_scope (by default the last block too). Either way adaptation
+    goes on while the loss falls: it stops when the mean loss of the last `window` steps is
+    less than min_drop (relative) below the mean of the `window` steps before (loss_plateau),
+    or at the scope's step budget."""
 
     window: int = 3
     min_drop: float = 0.02
-    max_steps: int = 30          # budget with scope "last"
+    max_steps: int = 30          # budget with near_scope
     far_loss: float = 670.0      # first loss: in-domain validation pairs 56-595, out-of-domain 760-1310
     far_scope: str = "head"
     far_max_steps: int = 60      # budget with far_scope
+    near_scope: str = "last"
 
 
 def loss_plateau(losses, window: int, min_drop: float) -> bool:
@@ -102,9 +104,10 @@ def adaptive_tta(model, ops_a, ops_b, policy: TTAPolicy = TTAPolicy(), sample: i
     gen = torch.Generator().manual_seed(seed)
     stage = TTAStage(tuned, ops_a, ops_b, "last", sample, lr, gen, partial_a)
     losses = [stage.step()]
-    scope, budget = "last", policy.max_steps
+    scope, budget = policy.near_scope, policy.max_steps
     if losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
         scope, budget = policy.far_scope, policy.far_max_steps
+    if scope != "last":
         stage = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, gen, partial_a)
     stop = "budget"
     while len(losses) < budget:
