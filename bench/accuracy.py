@@ -253,7 +253,8 @@ def tta_policy(spec):
     kw = {}
     for item in (spec.split(",") if spec else []):
         key, value = item.split("=")
-        kw[key] = value if fields[key] == "str" else (int(value) if fields[key] == "int" else float(value))
+        kw[key] = (value if fields[key] == "str" else None if value.lower() == "none" else
+                   int(value) if fields[key] == "int" else float(value))
     return TTAPolicy(**kw)
 
 

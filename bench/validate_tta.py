@@ -90,9 +90,11 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
 
 def replay(curves_by_scope, policy):
     """The adaptive rule replayed on recorded curves: [(steps, scope, error at the last evaluated
-    step not after the stop)] per pair. A pair whose first loss is above policy.far_loss follows
-    the curve of policy.far_scope (recorded from the trained weights; the rule's one step of
-    scope "last" before it is left out)."""
+    step not after the stop)] per pair. With policy.confident, a pair whose step-0 map is at
+    least that confident keeps it (0 steps) and any other follows the curve of
+    policy.far_scope; without it (or on curves recorded without confidence), a pair whose first
+    loss is above policy.far_loss does (recorded from the trained weights; the rule's one step
+    of scope "last" before it is left out)."""
     from fmatch_cli.match import loss_plateau
 
     out = []
@@ -100,7 +102,16 @@ def replay(curves_by_scope, policy):
     far = curves_by_scope.get(policy.far_scope, {}).get("curves")
     for i, c in enumerate(near):
         scope, budget = policy.near_scope, policy.max_steps
-        if c["loss"][0] > policy.far_loss and far is not None:
+        if policy.confident is not None and "0" in c.get("confidence", {}):
+            if c["confidence"]["0"]["confidence"] >= policy.confident:
+                out.append((0, None, c["error"]["0"]))
+                continue
+            if far is not None:  # a fixed number of steps, no plateau test
+                c = far[i]
+                t = max(int(t) for t in c["error"] if int(t) <= policy.doubtful_steps)
+                out.append((t, policy.far_scope, c["error"][str(t)]))
+                continue
+        elif c["loss"][0] > policy.far_loss and far is not None:
             scope, budget, c = policy.far_scope, policy.far_max_steps, far[i]
         losses = c["loss"][:1]
         while len(losses) < min(budget, len(c["loss"])) and not loss_plateau(losses, policy.window, policy.min_drop):
@@ -115,7 +126,7 @@ def _err(curve, t):
     return curve["error"][str(t)] if str(t) in curve["error"] else curve["error"][t]
 
 
-POLICIES = {"auto (default)": TTAPolicy()}
+POLICIES = {"auto (default)": TTAPolicy(), "auto without the confidence test": TTAPolicy(confident=None)}
 
 
 def merged(paths) -> dict:
@@ -146,7 +157,7 @@ def summary(results, policies):
             rows = replay(by_scope, policy)
             print(f"{group:18s} {name:40s} error {statistics.mean(r[2] for r in rows):6.2f}  "
                   f"steps {statistics.mean(r[0] for r in rows):5.1f}  "
-                  f"scopes {','.join(sorted(set(r[1] for r in rows)))}", flush=True)
+                  f"scopes {','.join(sorted(set(str(r[1]) for r in rows)))}", flush=True)
 
 
 def main():

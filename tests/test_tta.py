@@ -118,7 +118,7 @@ class TestAdaptiveTTA(unittest.TestCase):
 
     def test_matcher_records_the_rule_and_the_trained_weights_stay(self):
         m = Matcher(self.model_path, cache_dir=self.cache, sample=200,
-                    tta_policy=TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf))
+                    tta_policy=TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, confident=None))
         before = {k: v.clone() for k, v in m.model.state_dict().items()}
         info = m.match(self.files[0], self.files[0]).info
         self.assertEqual((info["tta"], info["tta_scope"], info["tta_stop"], info["tta_steps"]),
@@ -130,6 +130,19 @@ class TestAdaptiveTTA(unittest.TestCase):
         with self.assertRaises(FmatchError):
             Matcher(self.model_path, tta="often")
 
+    def test_a_doubtful_map_adapts_the_last_block_and_a_confident_one_nothing(self):
+        def info(confident):
+            policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=7,
+                               confident=confident)
+            return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
+                self.files[1], self.files[2]).info
+        kept, doubted = info(0.0), info(1.01)  # every map is at least 0 and below 1.01 confident
+        self.assertEqual((kept["tta_steps"], kept["tta_stop"]), (0, "confident"))
+        # the last block too, whatever the first loss, for exactly doubtful_steps steps
+        self.assertEqual((doubted["tta_scope"], doubted["tta_steps"], doubted["tta_stop"]), ("head", 7, "budget"))
+        self.assertEqual(kept["tta_confidence_first"], doubted["tta_confidence_first"])
+        self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
+
     def test_cli_json_shows_the_rule_and_refuses_a_bad_value(self):
         out = os.path.join(self.tmp.name, "m.txt")
         base = [sys.executable, "-m", "fmatch_cli.cli", "match", self.files[0], self.files[0], "-o", out,
@@ -137,7 +150,9 @@ class TestAdaptiveTTA(unittest.TestCase):
         r = subprocess.run(base + ["--json"], capture_output=True, text=True)
         self.assertEqual(r.returncode, 0, r.stderr)
         info = json.loads(r.stdout)
-        self.assertEqual((info["tta"], info["tta_scope"], info["tta_stop"]), ("auto", "last", "plateau"))
+        # a sphere's map to itself is ambiguous (its symmetries), so the tiny model's is doubtful
+        self.assertLess(info["tta_confidence_first"], 0.5)
+        self.assertEqual((info["tta"], info["tta_scope"]), ("auto", "head"))
         self.assertGreater(info["tta_steps"], 0)
         r = subprocess.run(base + ["--tta", "often"], capture_output=True, text=True)
         self.assertEqual(r.returncode, 2)

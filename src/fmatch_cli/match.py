@@ -69,6 +69,11 @@ def test_time_adapt(model, ops_a, ops_b, steps: int, sample: int = 1000, lr: flo
 class TTAPolicy:
     """The adaptive TTA rule (docs/tta.md; thresholds chosen on validation pairs of training shapes).
 
+    Two full shapes are first matched with the trained weights: a map at least `confident`
+    (confidence.score) is kept without adaptation; after a less confident one far_scope adapts
+    for doubtful_steps steps and that map is kept. None: no such test (and never for a
+    partial A); then the rule below decides.
+
     The first loss (of the trained weights) says how far the pair is from what the model was
     trained on. Below far_loss near_scope adapts (by default the output layer and solver,
     scope "last"); above it far_scope (by default the last block too). Either way adaptation
@@ -83,6 +88,8 @@ class TTAPolicy:
     far_scope: str = "head"
     far_max_steps: int = 60      # budget with far_scope
     near_scope: str = "last"
+    confident: float | None = confidence.LOW_CONFIDENCE  # the warning's threshold
+    doubtful_steps: int = 60     # far_scope steps after a map below `confident`
 
 
 def loss_plateau(losses, window: int, min_drop: float) -> bool:
@@ -96,22 +103,25 @@ def loss_plateau(losses, window: int, min_drop: float) -> bool:
 
 
 def adaptive_tta(model, ops_a, ops_b, policy: TTAPolicy = TTAPolicy(), sample: int = 1000, lr: float = 1e-3,
-                 seed: int = 0, partial_a=None):
+                 seed: int = 0, partial_a=None, doubtful: bool = False):
     """(model, (F_a, F_b), info): test_time_adapt with the adaptive rule of `policy` instead of
     a fixed number of steps. info: tta_steps, tta_scope, tta_stop ("plateau" or "budget"),
-    tta_loss_first, tta_loss_last (the sampled loss of the first and the last step)."""
+    tta_loss_first, tta_loss_last (the sampled loss of the first and the last step).
+    doubtful: the trained weights' map was below policy.confident, so the pair adapts
+    far_scope for policy.doubtful_steps steps, whatever its first loss and without the plateau
+    test."""
     tuned = copy.deepcopy(model).train()
     gen = torch.Generator().manual_seed(seed)
     stage = TTAStage(tuned, ops_a, ops_b, "last", sample, lr, gen, partial_a)
     losses = [stage.step()]
     scope, budget = policy.near_scope, policy.max_steps
-    if losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
-        scope, budget = policy.far_scope, policy.far_max_steps
+    if doubtful or losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
+        scope, budget = policy.far_scope, policy.doubtful_steps if doubtful else policy.far_max_steps
     if scope != "last":
         stage = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, gen, partial_a)
     stop = "budget"
     while len(losses) < budget:
-        if loss_plateau(losses, policy.window, policy.min_drop):
+        if not doubtful and loss_plateau(losses, policy.window, policy.min_drop):
             stop = "plateau"
             break
         losses.append(stage.step())
@@ -353,30 +363,54 @@ class Matcher:
             info["model"] = name
             if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
                 info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
-            if self.tta == "auto":
-                model, (F_a, F_b), tta_info = adaptive_tta(models[name], ops_a, ops_b, self.tta_policy,
-                                                           self.sample, partial_a=diag_a)
+            # one way for a partial A (no orthogonal map to average with) and for shapes over
+            # MAX_TARGETS (there both directions' subset searches would double the map's time)
+            large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
+                searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
+            bijective = self.bijective and not partial and not large
+            opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
+                        sinkhorn=self.sinkhorn and bijective)  # the plan ends the both-ways refinement only
+
+            def read_map(F_a, F_b):
+                with torch.no_grad():
+                    p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces,
+                                                       **opts)
+                    if both and p2p_ba is None:
+                        p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
+                p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
+                return p2p_ab, C_ba, p2p_ba, map_confidence(shape_a, shape_b, p2p_ab, p2p_ba)
+
+            model, mapped, policy = models[name], None, self.tta_policy
+            if self.tta == "auto" and not partial and policy.confident is not None:
+                # the trained weights' map first: a confident one is kept, a doubtful one adapted
+                with torch.no_grad():
+                    F_a, F_b = model.features(ops_a), model.features(ops_b)
+                t["network"] = time.perf_counter()
+                mapped = read_map(F_a, F_b)
+                info["tta_confidence_first"] = mapped[3]["confidence"]
+                tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="confident")
+                if mapped[3]["confidence"] < policy.confident:
+                    mapped = None
+                    model, (F_a, F_b), tta_info = adaptive_tta(model, ops_a, ops_b, policy, self.sample,
+                                                               doubtful=True)
+            elif self.tta == "auto":
+                model, (F_a, F_b), tta_info = adaptive_tta(model, ops_a, ops_b, policy, self.sample,
+                                                           partial_a=diag_a)
             else:
-                model, (F_a, F_b) = test_time_adapt(models[name], ops_a, ops_b, self.tta, self.sample,
+                model, (F_a, F_b) = test_time_adapt(model, ops_a, ops_b, self.tta, self.sample,
                                                     partial_a=diag_a, scope=self.tta_scope)
                 tta_info = dict(tta_steps=self.tta, tta_scope=self.tta_scope if self.tta else None,
                                 tta_stop="fixed")
-            t["network"] = time.perf_counter()
-            with torch.no_grad():
-                # one way for a partial A (no orthogonal map to average with) and for shapes over
-                # MAX_TARGETS (there both directions' subset searches would double the map's time)
-                large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
-                    searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
-                bijective = self.bijective and not partial and not large
-                opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
-                            sinkhorn=self.sinkhorn and bijective)  # the plan ends the both-ways refinement only
-                p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **opts)
-                if both and p2p_ba is None:
-                    p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
+            if mapped is None:
+                t["network"] = time.perf_counter()
+                mapped = read_map(F_a, F_b)
+            p2p_ab, C_ba, p2p_ba, confident = mapped
             info.update(tta="auto" if self.tta == "auto" else "fixed", **tta_info, **opts, **model.learned())
             t["map"] = time.perf_counter()
-        p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
-        info.update(map_confidence(shape_a, shape_b, p2p_ab, p2p_ba))
+        if self.method == "zoomout":
+            p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
+            confident = map_confidence(shape_a, shape_b, p2p_ab, p2p_ba)
+        info.update(confident)
         t["confidence"] = time.perf_counter()
         res = MatchResult(p2p_ab=to_original(p2p_ab, mesh_a, mesh_b),
                           p2p_ba=None if p2p_ba is None else to_original(p2p_ba, mesh_b, mesh_a),
