@@ -209,6 +209,14 @@ def merge_parts(results) -> dict:
                     row[key] = [None] * total
                     for i, p in parts.items():
                         row[key][i - 1::n] = p[key]
+            for key in ("models", "tta_scopes"):  # counts of pairs
+                if key in row:
+                    row[key] = {}
+                    for p in parts.values():
+                        for name, count in p[key].items():
+                            row[key][name] = row[key].get(name, 0) + count
+            if "per_pair_tta_steps" in row:
+                row["mean_tta_steps"] = float(np.mean(row["per_pair_tta_steps"]))
             row["error"] = float(np.mean(row["per_pair"]))
             row["auc"] = float(sum(p["auc"] * p["pairs"] for p in parts.values()) / total)
             row["median_seconds"] = float(statistics.median(row["seconds"]))
