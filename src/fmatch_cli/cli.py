@@ -327,8 +327,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default="auto", type=TTASteps(), show_default=True,
-              help="Test-time adaptation: 'auto' adapts while the loss falls, more of the network for shapes "
-                   "far from the model's training (docs/tta.md); N: exactly N steps of --tta-scope (0: none).")
+              help="Test-time adaptation: 'auto' keeps a map of the trained weights that is at least 0.5 "
+                   "confident and adapts the last block for 60 steps where it is less (a partial A: while "
+                   "the loss falls; docs/tta.md); N: exactly N steps of --tta-scope (0: none).")
 @click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), default="last", show_default=True,
               help="Weights a fixed --tta N adapts: the last block, output layer and solver (head), the output "
                    "layer and solver (last), or all.")
