@@ -102,14 +102,14 @@ def replay(curves_by_scope, policy):
     far = curves_by_scope.get(policy.far_scope, {}).get("curves")
     for i, c in enumerate(near):
         scope, budget = policy.near_scope, policy.max_steps
-        if policy.confident is not None and "0" in c.get("confidence", {}):
-            if c["confidence"]["0"]["confidence"] >= policy.confident:
-                out.append((0, None, c["error"]["0"]))
+        if policy.confident is not None and _has(c.get("confidence", {}), 0):
+            if _at(c["confidence"], 0)["confidence"] >= policy.confident:
+                out.append((0, None, _at(c["error"], 0)))
                 continue
             if far is not None:  # a fixed number of steps, no plateau test
                 c = far[i]
                 t = max(int(t) for t in c["error"] if int(t) <= policy.doubtful_steps)
-                out.append((t, policy.far_scope, c["error"][str(t)]))
+                out.append((t, policy.far_scope, _at(c["error"], t)))
                 continue
         elif c["loss"][0] > policy.far_loss and far is not None:
             scope, budget, c = policy.far_scope, policy.far_max_steps, far[i]
@@ -117,13 +117,17 @@ def replay(curves_by_scope, policy):
         while len(losses) < min(budget, len(c["loss"])) and not loss_plateau(losses, policy.window, policy.min_drop):
             losses.append(c["loss"][len(losses)])
         evaluated = sorted(int(t) for t in c["error"] if int(t) <= len(losses))
-        out.append((len(losses), scope, c["error"][str(evaluated[-1])] if str(evaluated[-1]) in c["error"]
-                    else c["error"][evaluated[-1]]))
+        out.append((len(losses), scope, _at(c["error"], evaluated[-1])))
     return out
 
 
-def _err(curve, t):
-    return curve["error"][str(t)] if str(t) in curve["error"] else curve["error"][t]
+def _has(by_step, t):
+    return str(t) in by_step or t in by_step
+
+
+def _at(by_step, t):
+    """by_step[t]: steps are int keys in a run's results, str keys once read back from JSON."""
+    return by_step[str(t)] if str(t) in by_step else by_step[t]
 
 
 POLICIES = {"auto (default)": TTAPolicy(), "auto without the confidence test": TTAPolicy(confident=None)}
@@ -148,7 +152,7 @@ def summary(results, policies):
         for scope, rec in by_scope.items():
             curves = rec["curves"]
             steps = sorted({int(t) for c in curves for t in c["error"]})
-            errs = "  ".join(f"{t}:{statistics.mean(_err(c, t) for c in curves):.2f}" for t in steps)
+            errs = "  ".join(f"{t}:{statistics.mean(_at(c['error'], t) for c in curves):.2f}" for t in steps)
             print(f"{group:18s} {scope:10s} {len(curves)} pairs  {errs}  "
                   f"({statistics.mean(c['step_seconds'] for c in curves):.2f} s/step)", flush=True)
         for name, policy in policies.items():
