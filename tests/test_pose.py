@@ -157,3 +157,65 @@ def test_training_frame_of_a_part_keeps_it_upright_when_its_axes_change_order():
     assert float(training_frame(part, m)[1, 1]) < 0.5           # up lands on another axis
     R = training_frame(part, m, any_up=True)
     assert float(R[1, 1]) > 0.99 and float(torch.det(R)) > 0.99
+
+
+def _ellipsoid_ops(tmp_path, k=30):
+    """ShapeOps and faces of an icosphere stretched to semi-axes 2, 1, 0.6 (x long, y up)."""
+    from conftest import icosphere
+    from fmatch_cli.nn.diffusion_net import ShapeOps
+    from fmatch_cli.preprocess import load_shape
+
+    v, f = icosphere(3)
+    path = os.path.join(str(tmp_path), "ellipsoid.off")
+    write_mesh(path, v * np.array([2.0, 1.0, 0.6]), f)
+    _, shape, _ = load_shape(path, k)
+    return ShapeOps.from_shape(shape), shape
+
+
+def _swapped_end_features(xyz, tip: float = 0.6):
+    """(n, 16) smooth features of the points (n, 3), and the same with the two ends beyond |x| >
+    tip * max |x| swapped (each end's features those of the other end's half-turned points): B's front
+    looks like A's back, the failure of features that do not tell front from hind legs."""
+    half = torch.tensor([-1.0, 1.0, -1.0])
+    W = torch.randn(9, 16, generator=torch.Generator().manual_seed(0))
+    f = lambda p: torch.tanh(torch.cat([p, p * p, p[:, :1] * p[:, 1:], p[:, 1:2] * p[:, 2:]], 1) @ W)  # noqa: E731
+    F = f(xyz)
+    ends = xyz[:, 0].abs() > tip * xyz[:, 0].abs().max()
+    F_swapped = torch.where(ends[:, None], f(xyz * half), F)
+    return F, F_swapped
+
+
+def test_heading_aligned_turns_a_to_the_heading_the_map_shows():
+    from fmatch_cli.match import heading_aligned
+
+    pts, mass = ellipsoid_points()
+    ident = torch.arange(pts.shape[0])
+    half = torch.tensor([-1.0, 1.0, -1.0])
+    assert torch.equal(heading_aligned(pts, pts, mass, ident), pts)       # same heading: kept
+    turned = pts * half                                                    # A faces the other way
+    assert torch.allclose(heading_aligned(turned, pts, mass, ident), pts)  # turned back
+
+
+def test_coordinates_keep_front_and_back_apart_where_features_confuse_them(tmp_path):
+    """Features that swap the two ends send them to the wrong end in the feature search; with
+    the coordinates, A turned to B's heading by that map, the search keeps them apart, also when
+    A faces the other way; and the refined map is no worse for them."""
+    from fmatch_cli.evaluate import geodesic_errors
+    from fmatch_cli.match import network_p2p
+
+    ops, shape = _ellipsoid_ops(tmp_path)
+    ident = np.arange(ops.n)
+    err = lambda p: geodesic_errors(shape.vertices, shape.faces, p.numpy(), ident, ident).mean() * 100  # noqa: E731
+    F_a, F_b = _swapped_end_features(ops.xyz)
+    turned = posed(ops, torch.diag(torch.tensor([-1.0, 1.0, -1.0])))   # the same shape, half turned
+    with torch.no_grad():
+        plain = network_p2p(F_a, F_b, ops, ops, shape.faces, refine=0)[0]
+        prior = network_p2p(F_a, F_b, ops, ops, shape.faces, refine=0, coord_weight=1.0)[0]
+        prior_turned = network_p2p(F_a, F_b, turned, ops, shape.faces, refine=0, coord_weight=1.0)[0]
+        opts = dict(faces_a=shape.faces, refine=10, step=10)
+        refined = network_p2p(F_a, F_b, ops, ops, shape.faces, **opts)[0]
+        refined_prior = network_p2p(F_a, F_b, ops, ops, shape.faces, coord_weight=1.0, **opts)[0]
+    assert err(plain) > 20.0, err(plain)  # the features alone: the ends swapped
+    assert err(prior) < 0.2 * err(plain), (err(prior), err(plain))
+    assert err(prior_turned) < 0.2 * err(plain), (err(prior_turned), err(plain))
+    assert err(refined_prior) <= err(refined) + 0.5, (err(refined_prior), err(refined))

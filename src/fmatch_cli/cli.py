@@ -339,6 +339,10 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--feature-weight", default=6.0, show_default=True, type=click.FloatRange(0),
               help="Weight of the network features (32 principal axes) joined to the spectral embedding "
                    "in the refinement's searches (0: plain ZoomOut).")
+@click.option("--coord-weight", default=1.0, show_default=True, type=click.FloatRange(0),
+              help="Weight of the shapes' canonical-pose coordinates, A turned to B's heading, in the map's "
+                   "searches: with a coordinate-input model (smal) and a full A only (0: features alone; "
+                   "docs/pose.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
@@ -368,7 +372,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options()
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, one_way, nearest, both, both_old, fmap, partial,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, one_way, nearest, both, both_old, fmap, partial,
           as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -389,8 +393,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
         both = True
     given = _given_options(click.get_current_context())
     if method == "zoomout":
-        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--refine", "--one-way",
-                                    "--nearest") if o in given]
+        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--coord-weight",
+                                    "--refine", "--one-way", "--nearest") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
@@ -398,7 +402,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, on
         raise click.UsageError(f"{', '.join(batch_only)}: batch options, used only with --pairs")
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
-                  refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest)
+                  refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
+                  coord_weight=coord_weight)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

@@ -19,10 +19,10 @@ from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
-from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap,
+from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap, search,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
 from .model_choice import AUTO, choose_model
-from .pose import CANDIDATES
+from .pose import CANDIDATES, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -31,6 +31,7 @@ DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfuncti
 REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
 DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches
 DEFAULT_FEATURE_AXES = 32  # the features' principal axes joined to the spectral embedding
+DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordinate-input models, full A)
 
 
 @dataclass
@@ -138,10 +139,11 @@ class TTAStage:
     current weights. Scopes as in test_time_adapt; scope "last" is the projected fast path
     (_LastLayer)."""
 
-    def __init__(self, tuned, ops_a, ops_b, scope: str, sample: int, lr: float, gen, partial_a=None):
+    def __init__(self, tuned, ops_a, ops_b, scope: str, sample: int, lr: float, gen, partial_a=None,
+                 weights: dict | None = None):
         net = tuned.net
         self.tuned, self.ops_a, self.ops_b, self.sample, self.gen = tuned, ops_a, ops_b, sample, gen
-        self.partial_a = partial_a
+        self.partial_a, self.weights = partial_a, weights
         if scope == "last":
             self.last = _LastLayer(tuned, ops_a, ops_b)
             self.params = list(net.last.parameters()) + list(tuned.solver.parameters())
@@ -167,7 +169,8 @@ class TTAStage:
             C_ab, C_ba = self.tuned.fmaps(F_a, F_b, self.ops_a, self.ops_b)
             # X = B (full), Y = A (possibly partial)
             loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(self.ops_b, self.sample, self.gen),
-                                sample_shape(self.ops_a, self.sample, self.gen), partial_y=self.partial_a)
+                                sample_shape(self.ops_a, self.sample, self.gen), partial_y=self.partial_a,
+                                weights=self.weights, ops_x=self.ops_b, ops_y=self.ops_a)
         _adam_step(self.opt, loss, self.params)
         return float(loss.detach())
 
@@ -260,10 +263,24 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
     return _feature_map(F_a, F_b, faces_b, max_targets), _feature_map(F_b, F_a, faces_a, max_targets)
 
 
+def heading_aligned(xyz_a, xyz_b, mass_a, p2p_ab, spread: float = 0.25):
+    """(n_a, 3) A's canonical-pose coordinates (pose.py) turned to B's heading: as they are, or
+    after a half turn about up (x, z negated), whichever puts more of A's area near the points
+    of B the map p2p_ab sends it to (a Gaussian count, width `spread` times B's RMS radius, so
+    that the parts the map has wrong do not decide). The frames leave which end is the head
+    open, and the features are trained not to tell; the map, right over most of the body, does."""
+    X_b = xyz_b[p2p_ab]
+    c_b = xyz_b.mean(0)
+    width2 = 2 * (spread ** 2) * ((xyz_b - c_b) ** 2).sum(1).mean()
+    turned = xyz_a * torch.tensor([-1.0, 1.0, -1.0], dtype=xyz_a.dtype, device=xyz_a.device)  # the other e_0 sign
+    near = lambda X: float((mass_a * torch.exp(-((X - X_b) ** 2).sum(1) / width2)).sum())  # noqa: E731
+    return xyz_a if near(xyz_a) >= near(turned) else turned
+
+
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
-                axes: int = DEFAULT_FEATURE_AXES):
+                axes: int = DEFAULT_FEATURE_AXES, coord_weight: float = 0.0, coord_init: float | None = None):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -273,20 +290,40 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     bijective: refine A -> B and B -> A together from one averaged functional map (maps.zoomout_both; p2p_ba is then returned),
     else A -> B alone (p2p_ba None); sinkhorn: the both-ways refinement reads its final maps
     from the entropic transport plan (maps.sinkhorn_maps). Chunked, no n x n matrix; on a shape larger than
-    max_targets the searches into it start from a random subset and descend over its edges."""
-    if not refine:
-        p2p_ab = _feature_map(F_a, F_b, faces_b, max_targets)
-        return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
-    emb_a, emb_b = (feature_embedding(F_a, F_b, dims=axes, weight=feature_weight) if feature_weight > 0
+    max_targets the searches into it start from a random subset and descend over its edges.
+
+    coord_weight > 0 (canonical-pose shapes, pose.py): the shapes' coordinates, A turned to
+    B's heading by the feature map (heading_aligned), join every search times coord_weight
+    (coord_init in the first, feature one; default the same): a prior that keeps apart front
+    and hind parts, which the features can confuse across body types."""
+    emb_a, emb_b = (feature_embedding(F_a, F_b, dims=axes, weight=feature_weight) if refine and feature_weight > 0
                     else (None, None))
+    if coord_weight > 0:
+        X_b = ops_b.xyz
+        X_a = heading_aligned(ops_a.xyz, X_b, ops_a.mass, _feature_map(F_a, F_b, faces_b, max_targets))
+        w0 = coord_weight if coord_init is None else coord_init
+        unit = torch.nn.functional.normalize
+        P_a, P_b = torch.cat([unit(F_a, dim=-1), w0 * X_a], 1), torch.cat([unit(F_b, dim=-1), w0 * X_b], 1)
+        first = lambda: search(P_a, P_b, faces_b, max_targets)                     # noqa: E731
+        firsts = lambda: ((nn_query_both(P_a, P_b) if not (searches_subset(P_a.shape[0], faces_a, max_targets)
+                           or searches_subset(P_b.shape[0], faces_b, max_targets))
+                           else (first(), search(P_b, P_a, faces_a, max_targets))))  # noqa: E731
+        ca, cb = coord_weight * X_a, coord_weight * X_b
+        emb_a, emb_b = (ca, cb) if emb_a is None else (torch.cat([emb_a, ca], 1), torch.cat([emb_b, cb], 1))
+    else:
+        first = lambda: _feature_map(F_a, F_b, faces_b, max_targets)                # noqa: E731
+        firsts = lambda: _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)    # noqa: E731
+    if not refine:
+        p2p_ab = first()
+        return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
     k = ops_a.evecs.shape[1]
     if not bijective:
-        p2p_ab, k0 = _feature_map(F_a, F_b, faces_b, max_targets), min(refine, k)
+        p2p_ab, k0 = first(), min(refine, k)
         C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0], ops_b.evecs[:, :k0])
         p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=step,
                                faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
         return p2p_ab, C_ba, None
-    p2p_ab, p2p_ba = _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
+    p2p_ab, p2p_ba = firsts()
     p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
                                         ops_b.evecs_trans, refine, k, step=step, faces_a=faces_a,
                                         faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b,
@@ -301,12 +338,13 @@ class Matcher:
     def __init__(self, model: str | None = None, method: str = "network", tta: int | str | None = None,
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
-                 sinkhorn: bool = True, tta_policy: TTAPolicy | None = None):
+                 sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
+                 coord_weight: float = DEFAULT_COORD_WEIGHT):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
         of scope tta_scope [default: DEFAULT_TTA]."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
-        self.sinkhorn, self.tta_policy = sinkhorn, tta_policy or TTAPolicy()
+        self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -368,8 +406,12 @@ class Matcher:
             large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
                 searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
             bijective = self.bijective and not partial and not large
+            # canonical-pose coordinates in the searches: full shapes of a coordinate-input model only
+            coord = self.coord_weight if uses_pose(models[name]) and not partial else 0.0
+            info["coord_weight"] = coord
             opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
-                        sinkhorn=self.sinkhorn and bijective)  # the plan ends the both-ways refinement only
+                        sinkhorn=self.sinkhorn and bijective,  # the plan ends the both-ways refinement only
+                        coord_weight=coord)
 
             def read_map(F_a, F_b):
                 with torch.no_grad():
