@@ -74,11 +74,16 @@ def main():
     ap.add_argument("--tta", default="0")
     ap.add_argument("--refine", type=int, default=None, help="Matcher's refine [default: its default]")
     ap.add_argument("--label", default=None)
+    ap.add_argument("--coord-weight", type=float, default=None,
+                    help="Matcher's coord_weight, the coordinate prior of canonical-pose models [default: its default]")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     tta = args.tta if args.tta == "auto" else int(args.tta)
-    matcher = Matcher(model=args.model, tta=tta, **({} if args.refine is None else dict(refine=args.refine)))
+    opts = {} if args.refine is None else dict(refine=args.refine)
+    if args.coord_weight is not None:
+        opts["coord_weight"] = args.coord_weight
+    matcher = Matcher(model=args.model, tta=tta, **opts)
     results = {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):

@@ -34,6 +34,7 @@ from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
 from fmatch_cli.match import Matcher, TTAPolicy, TTAStage, map_confidence, network_p2p, shard  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
+from fmatch_cli.pose import uses_pose  # noqa: E402
 
 
 def start(args) -> dict:
@@ -69,6 +70,7 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
     mesh_b, shape_b, ops_b, _ = matcher._shape(b)
     name, _, ops_a, ops_b, _ = choose_model(matcher.models, ops_a, ops_b)  # a canonical-pose model's frames
     gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
+    coord = matcher.coord_weight if uses_pose(matcher.models[name]) else 0.0  # as Matcher.match (full pairs)
     tuned = copy.deepcopy(matcher.models[name]).train()
     stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, lr, torch.Generator().manual_seed(0))
     losses, errors, confs, spent = [], {}, {}, 0.0
@@ -76,7 +78,8 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
         if t in eval_at:
             with torch.no_grad():
                 F_a, F_b = stage.features()
-                p2p, _, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces)
+                p2p, _, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces,
+                                             coord_weight=coord)
             p2p = p2p.cpu().numpy()
             confs[t] = map_confidence(shape_a, shape_b, p2p, None if p2p_ba is None else p2p_ba.cpu().numpy())
             p2p = to_original(p2p, mesh_a, mesh_b)

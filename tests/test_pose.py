@@ -126,7 +126,10 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     plain, rotated = matcher.match(a, b), matcher.match(str(rot_a), str(rot_b))
     for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
         assert tuple(res.info["pose"]["a"]) in CANDIDATES and tuple(res.info["pose"]["b"]) in CANDIDATES
+        assert res.info["coord_weight"] == 1.0  # the coordinate prior, in the canonical frames
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
+    off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, coord_weight=0.0).match(a, b)
+    assert off.info["coord_weight"] == 0.0
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():
@@ -194,6 +197,8 @@ def test_heading_aligned_turns_a_to_the_heading_the_map_shows():
     assert torch.equal(heading_aligned(pts, pts, mass, ident), pts)       # same heading: kept
     turned = pts * half                                                    # A faces the other way
     assert torch.allclose(heading_aligned(turned, pts, mass, ident), pts)  # turned back
+    moved = turned + torch.tensor([0.5, -0.2, 0.1])                        # a part, centred on itself
+    assert torch.allclose(heading_aligned(moved, pts, mass, ident, shift=True), pts, atol=1e-5)
 
 
 def test_coordinates_keep_front_and_back_apart_where_features_confuse_them(tmp_path):

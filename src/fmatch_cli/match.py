@@ -31,7 +31,7 @@ DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfuncti
 REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
 DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches
 DEFAULT_FEATURE_AXES = 32  # the features' principal axes joined to the spectral embedding
-DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordinate-input models, full A)
+DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordinate-input models)
 
 
 @dataclass
@@ -263,24 +263,32 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
     return _feature_map(F_a, F_b, faces_b, max_targets), _feature_map(F_b, F_a, faces_a, max_targets)
 
 
-def heading_aligned(xyz_a, xyz_b, mass_a, p2p_ab, spread: float = 0.25):
+def heading_aligned(xyz_a, xyz_b, mass_a, p2p_ab, spread: float = 0.25, shift: bool = False):
     """(n_a, 3) A's canonical-pose coordinates (pose.py) turned to B's heading: as they are, or
     after a half turn about up (x, z negated), whichever puts more of A's area near the points
     of B the map p2p_ab sends it to (a Gaussian count, width `spread` times B's RMS radius, so
     that the parts the map has wrong do not decide). The frames leave which end is the head
-    open, and the features are trained not to tell; the map, right over most of the body, does."""
+    open, and the features are trained not to tell; the map, right over most of the body, does.
+    shift: each candidate is also moved so that its centroid is that of the points the map
+    sends it to (a part's frame is centred on the part, not on its place in B)."""
     X_b = xyz_b[p2p_ab]
     c_b = xyz_b.mean(0)
     width2 = 2 * (spread ** 2) * ((xyz_b - c_b) ** 2).sum(1).mean()
-    turned = xyz_a * torch.tensor([-1.0, 1.0, -1.0], dtype=xyz_a.dtype, device=xyz_a.device)  # the other e_0 sign
-    near = lambda X: float((mass_a * torch.exp(-((X - X_b) ** 2).sum(1) / width2)).sum())  # noqa: E731
-    return xyz_a if near(xyz_a) >= near(turned) else turned
+    best = None
+    for signs in ((1.0, 1.0, 1.0), (-1.0, 1.0, -1.0)):  # as it is; a half turn about up (the other e_0 sign)
+        X = xyz_a * torch.tensor(signs, dtype=xyz_a.dtype, device=xyz_a.device)
+        if shift:
+            X = X + (mass_a[:, None] * (X_b - X)).sum(0) / mass_a.sum()
+        near = float((mass_a * torch.exp(-((X - X_b) ** 2).sum(1) / width2)).sum())
+        if best is None or near > best[0]:
+            best = (near, X)
+    return best[1]
 
 
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
-                axes: int = DEFAULT_FEATURE_AXES, coord_weight: float = 0.0, coord_init: float | None = None):
+                axes: int = DEFAULT_FEATURE_AXES, coord_weight: float = 0.0, coord_shift: bool = False):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -293,26 +301,34 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     max_targets the searches into it start from a random subset and descend over its edges.
 
     coord_weight > 0 (canonical-pose shapes, pose.py): the shapes' coordinates, A turned to
-    B's heading by the feature map (heading_aligned), join every search times coord_weight
-    (coord_init in the first, feature one; default the same): a prior that keeps apart front
-    and hind parts, which the features can confuse across body types."""
+    B's heading by the feature map (heading_aligned), join every search times coord_weight:
+    a prior that keeps apart front and hind parts, which the features can confuse across body
+    types. coord_shift (a partial A): A is also moved to where the feature map puts it
+    (heading_aligned's shift)."""
     emb_a, emb_b = (feature_embedding(F_a, F_b, dims=axes, weight=feature_weight) if refine and feature_weight > 0
                     else (None, None))
     if coord_weight > 0:
         X_b = ops_b.xyz
-        X_a = heading_aligned(ops_a.xyz, X_b, ops_a.mass, _feature_map(F_a, F_b, faces_b, max_targets))
-        w0 = coord_weight if coord_init is None else coord_init
+        p0 = _feature_map(F_a, F_b, faces_b, max_targets)
+        X_a = heading_aligned(ops_a.xyz, X_b, ops_a.mass, p0, shift=coord_shift)
         unit = torch.nn.functional.normalize
-        P_a, P_b = torch.cat([unit(F_a, dim=-1), w0 * X_a], 1), torch.cat([unit(F_b, dim=-1), w0 * X_b], 1)
-        first = lambda: search(P_a, P_b, faces_b, max_targets)                     # noqa: E731
-        firsts = lambda: ((nn_query_both(P_a, P_b) if not (searches_subset(P_a.shape[0], faces_a, max_targets)
-                           or searches_subset(P_b.shape[0], faces_b, max_targets))
-                           else (first(), search(P_b, P_a, faces_a, max_targets))))  # noqa: E731
+        P_a = torch.cat([unit(F_a, dim=-1), coord_weight * X_a], 1)   # (n_a, c + 3)
+        P_b = torch.cat([unit(F_b, dim=-1), coord_weight * X_b], 1)   # (n_b, c + 3)
         ca, cb = coord_weight * X_a, coord_weight * X_b
         emb_a, emb_b = (ca, cb) if emb_a is None else (torch.cat([emb_a, ca], 1), torch.cat([emb_b, cb], 1))
-    else:
-        first = lambda: _feature_map(F_a, F_b, faces_b, max_targets)                # noqa: E731
-        firsts = lambda: _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)    # noqa: E731
+
+    def first():  # the first map A -> B
+        if coord_weight > 0:
+            return search(P_a, P_b, faces_b, max_targets)
+        return _feature_map(F_a, F_b, faces_b, max_targets)
+
+    def firsts():  # the first maps both ways
+        if coord_weight <= 0:
+            return _feature_maps(F_a, F_b, faces_a, faces_b, max_targets)
+        if searches_subset(P_a.shape[0], faces_a, max_targets) or searches_subset(P_b.shape[0], faces_b, max_targets):
+            return first(), search(P_b, P_a, faces_a, max_targets)
+        return nn_query_both(P_a, P_b)
+
     if not refine:
         p2p_ab = first()
         return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
@@ -406,12 +422,12 @@ class Matcher:
             large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
                 searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
             bijective = self.bijective and not partial and not large
-            # canonical-pose coordinates in the searches: full shapes of a coordinate-input model only
-            coord = self.coord_weight if uses_pose(models[name]) and not partial else 0.0
+            # canonical-pose coordinates in the searches (coordinate-input models); a part is moved to its place
+            coord = self.coord_weight if uses_pose(models[name]) else 0.0
             info["coord_weight"] = coord
             opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
                         sinkhorn=self.sinkhorn and bijective,  # the plan ends the both-ways refinement only
-                        coord_weight=coord)
+                        coord_weight=coord, coord_shift=bool(partial))
 
             def read_map(F_a, F_b):
                 with torch.no_grad():

@@ -205,15 +205,17 @@ class Validator:
         """Each pair's mean geodesic error x100, in the order of the pairs."""
         from .evaluate import geodesic_errors
         from .maps import to_original
-        from .match import network_p2p
+        from .match import DEFAULT_COORD_WEIGHT, network_p2p
 
         model.eval()
         errs = []
+        coord = DEFAULT_COORD_WEIGHT if uses_pose(model) else 0.0  # as fmatch match makes a full pair's map
         with torch.no_grad():
             for (ma, oa), (mb, ob), ga, gb, geo in self.items:
                 if uses_pose(model):  # validation shapes are training shapes: upright
                     oa, ob = (posed(o, training_frame(o.xyz, o.mass)) for o in (oa, ob))
-                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces, faces_a=ma.faces)[0]
+                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mb.faces, faces_a=ma.faces,
+                                  coord_weight=coord)[0]
                 p2p = to_original(p2p.cpu().numpy(), ma, mb)
                 errs.append(float(geodesic_errors(None, None, p2p, ga, gb, geo=geo).mean() * 100))
         model.train()
