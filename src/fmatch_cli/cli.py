@@ -340,9 +340,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="Weight of the network features (32 principal axes) joined to the spectral embedding "
                    "in the refinement's searches (0: plain ZoomOut).")
 @click.option("--coord-weight", default=1.0, show_default=True, type=click.FloatRange(0),
-              help="Weight of the shapes' canonical-pose coordinates, A turned to B's heading, in the map's "
-                   "searches: with a coordinate-input model (smal) and a full A only (0: features alone; "
-                   "docs/pose.md).")
+              help="Weight of the shapes' canonical-pose coordinates, A turned to B's heading (a partial A "
+                   "also moved to its place), in the map's searches; coordinate-input models (smal, "
+                   "smal_partial) only (0: features alone; docs/pose.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
