@@ -139,11 +139,10 @@ class TTAStage:
     current weights. Scopes as in test_time_adapt; scope "last" is the projected fast path
     (_LastLayer)."""
 
-    def __init__(self, tuned, ops_a, ops_b, scope: str, sample: int, lr: float, gen, partial_a=None,
-                 weights: dict | None = None):
+    def __init__(self, tuned, ops_a, ops_b, scope: str, sample: int, lr: float, gen, partial_a=None):
         net = tuned.net
         self.tuned, self.ops_a, self.ops_b, self.sample, self.gen = tuned, ops_a, ops_b, sample, gen
-        self.partial_a, self.weights = partial_a, weights
+        self.partial_a = partial_a
         if scope == "last":
             self.last = _LastLayer(tuned, ops_a, ops_b)
             self.params = list(net.last.parameters()) + list(tuned.solver.parameters())
@@ -169,8 +168,7 @@ class TTAStage:
             C_ab, C_ba = self.tuned.fmaps(F_a, F_b, self.ops_a, self.ops_b)
             # X = B (full), Y = A (possibly partial)
             loss, _ = pair_loss(F_b, F_a, C_ba, C_ab, sample_shape(self.ops_b, self.sample, self.gen),
-                                sample_shape(self.ops_a, self.sample, self.gen), partial_y=self.partial_a,
-                                weights=self.weights, ops_x=self.ops_b, ops_y=self.ops_a)
+                                sample_shape(self.ops_a, self.sample, self.gen), partial_y=self.partial_a)
         _adam_step(self.opt, loss, self.params)
         return float(loss.detach())
 
