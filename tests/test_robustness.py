@@ -50,9 +50,15 @@ PROPS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthC
 fm = run_cli  # the in-process CLI runner of conftest.py: (exit code, stdout, stderr)
 
 
+def _default_sigint():
+    """In the child: Ctrl-C's default action, as in a terminal. A shell script's background job
+    (`pytest &`) starts with SIGINT ignored, which the child would inherit."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def fm_proc(*args, **kw):
     return subprocess.Popen([sys.executable, "-m", "fmatch_cli.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint, **kw)
 
 
 def assert_one_line_error(res, code, name=None):
