@@ -32,9 +32,9 @@ from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, TTAPolicy, TTAStage, map_confidence, network_p2p, shard  # noqa: E402
+from fmatch_cli.match import (Matcher, TTAPolicy, TTAStage, coord_weight_for, map_confidence, network_p2p,  # noqa: E402
+                              shard)
 from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.pose import uses_pose  # noqa: E402
 
 
 def start(args) -> dict:
@@ -70,7 +70,7 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
     mesh_b, shape_b, ops_b, _ = matcher._shape(b)
     name, _, ops_a, ops_b, _ = choose_model(matcher.models, ops_a, ops_b)  # a canonical-pose model's frames
     gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
-    coord = matcher.coord_weight if uses_pose(matcher.models[name]) else 0.0  # as Matcher.match (full pairs)
+    coord = coord_weight_for(matcher.models[name], matcher.coord_weight)  # as Matcher.match (full pairs)
     tuned = copy.deepcopy(matcher.models[name]).train()
     stage = TTAStage(tuned, ops_a, ops_b, scope, matcher.sample, lr, torch.Generator().manual_seed(0))
     losses, errors, confs, spent = [], {}, {}, 0.0

@@ -283,6 +283,12 @@ def heading_aligned(xyz_a, xyz_b, mass_a, p2p_ab, spread: float = 0.25, shift: b
     return best[1]
 
 
+def coord_weight_for(model, weight: float = DEFAULT_COORD_WEIGHT) -> float:
+    """The coordinate prior's weight a model's maps use: `weight` for a canonical-pose model
+    (pose.uses_pose), 0 for any other (its inputs have no frame)."""
+    return weight if uses_pose(model) else 0.0
+
+
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
@@ -309,10 +315,9 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
         X_b = ops_b.xyz
         p0 = _feature_map(F_a, F_b, faces_b, max_targets)
         X_a = heading_aligned(ops_a.xyz, X_b, ops_a.mass, p0, shift=coord_shift)
-        unit = torch.nn.functional.normalize
-        P_a = torch.cat([unit(F_a, dim=-1), coord_weight * X_a], 1)   # (n_a, c + 3)
-        P_b = torch.cat([unit(F_b, dim=-1), coord_weight * X_b], 1)   # (n_b, c + 3)
         ca, cb = coord_weight * X_a, coord_weight * X_b
+        unit = torch.nn.functional.normalize
+        P_a, P_b = torch.cat([unit(F_a, dim=-1), ca], 1), torch.cat([unit(F_b, dim=-1), cb], 1)  # (n, c + 3)
         emb_a, emb_b = (ca, cb) if emb_a is None else (torch.cat([emb_a, ca], 1), torch.cat([emb_b, cb], 1))
 
     def first():  # the first map A -> B
@@ -420,9 +425,8 @@ class Matcher:
             large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \
                 searches_subset(ops_b.n, mesh_b.faces, MAX_TARGETS)
             bijective = self.bijective and not partial and not large
-            # canonical-pose coordinates in the searches (coordinate-input models); a part is moved to its place
-            coord = self.coord_weight if uses_pose(models[name]) else 0.0
-            info["coord_weight"] = coord
+            # canonical-pose coordinates in the searches (reported with opts); a part is moved to its place
+            coord = coord_weight_for(models[name], self.coord_weight)
             opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
                         sinkhorn=self.sinkhorn and bijective,  # the plan ends the both-ways refinement only
                         coord_weight=coord, coord_shift=bool(partial))

@@ -205,11 +205,11 @@ class Validator:
         """Each pair's mean geodesic error x100, in the order of the pairs."""
         from .evaluate import geodesic_errors
         from .maps import to_original
-        from .match import DEFAULT_COORD_WEIGHT, network_p2p
+        from .match import coord_weight_for, network_p2p
 
         model.eval()
         errs = []
-        coord = DEFAULT_COORD_WEIGHT if uses_pose(model) else 0.0  # as fmatch match makes a full pair's map
+        coord = coord_weight_for(model)  # as fmatch match makes a full pair's map
         with torch.no_grad():
             for (ma, oa), (mb, ob), ga, gb, geo in self.items:
                 if uses_pose(model):  # validation shapes are training shapes: upright
