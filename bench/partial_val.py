@@ -5,7 +5,7 @@
 For each validation pair (X, Y) of training shapes (FAUST_r: runs of bench/accuracy.py's
 validation pairs, tr_reg_000-079; SMAL_r: train.txt), X is cut into a partial shape the way
 `fmatch train --partial` makes them (partial_shapes.partial_shape: a plane cut, then geodesic
-holes) and matched to the full Y with `Matcher.match(partial=True)`; the error is the mean
+holes; --min-area as `fmatch train --partial-min-area`) and matched to the full Y with `Matcher.match(partial=True)`; the error is the mean
 geodesic error x100 on Y over X's ground-truth points that the part keeps. This is where the
 partial-shape settings are chosen; SHREC'16 (bench/accuracy.py --datasets shrec) is the test.
 Results go to bench/results/partial_val.json.
@@ -42,7 +42,7 @@ def training_names(data, ds):
         return [ln.strip() for ln in fh if ln.strip()]
 
 
-def partial_pairs(data, ds, n_pairs, work):
+def partial_pairs(data, ds, n_pairs, work, min_area=None):
     """[(kind, partial X path, full Y path, gt_a (on the part), gt_b (on Y))]: n_pairs pairs
     of distinct training shapes, each with one plane cut and one shape with holes of X."""
     root = os.path.join(data, "FAUST_r" if ds == "faust" else "SMAL_r")
@@ -55,7 +55,7 @@ def partial_pairs(data, ds, n_pairs, work):
         vx = read_vertex_list(os.path.join(root, "corres", x + ".vts"))
         vy = read_vertex_list(os.path.join(root, "corres", y + ".vts"))
         for variant in (0, 1):
-            kept, faces, kind = partial_shape(mx.vertices, mx.faces, rng, variant)
+            kept, faces, kind = partial_shape(mx.vertices, mx.faces, rng, variant, min_area)
             path = os.path.join(work, f"{ds}_{x}_{kind}{i}.off")
             write_off(path, mx.vertices[kept], faces)
             pos = np.full(mx.n_original, -1)
@@ -74,8 +74,12 @@ def main():
     ap.add_argument("--tta", default="0")
     ap.add_argument("--refine", type=int, default=None, help="Matcher's refine [default: its default]")
     ap.add_argument("--label", default=None)
+    ap.add_argument("--min-area", type=float, default=None,
+                    help="smallest area share of a part, as fmatch train --partial-min-area [default: its default]")
     ap.add_argument("--coord-weight", type=float, default=None,
                     help="Matcher's coord_weight, the coordinate prior of canonical-pose models [default: its default]")
+    ap.add_argument("--any-up", choices=("0", "1"), default=None,
+                    help="Matcher's partial_any_up: every principal axis of a part as up [default: its default]")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -83,11 +87,13 @@ def main():
     opts = {} if args.refine is None else dict(refine=args.refine)
     if args.coord_weight is not None:
         opts["coord_weight"] = args.coord_weight
+    if args.any_up is not None:
+        opts["partial_any_up"] = args.any_up == "1"
     matcher = Matcher(model=args.model, tta=tta, **opts)
     results = {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):
-            for kind, a, b, gt_a, gt_b in partial_pairs(args.data, ds, args.pairs, work):
+            for kind, a, b, gt_a, gt_b in partial_pairs(args.data, ds, args.pairs, work, args.min_area):
                 t = time.perf_counter()
                 res = matcher.match(a, b, partial=True, coverage=False)
                 mb = load_mesh(b)
@@ -98,7 +104,9 @@ def main():
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, "
                       f"{time.perf_counter() - t:.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
-    label = args.label or f"model {args.model}, TTA {args.tta}"
+    label = args.label or (f"model {args.model}, TTA {args.tta}"
+                           + ("" if args.min_area is None else f", min area {args.min_area:g}")
+                           + ("" if args.any_up is None else f", any up {args.any_up}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}

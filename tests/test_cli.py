@@ -128,7 +128,19 @@ def test_train_on_partial_shapes_records_the_options(dataset, tmp_path):
         assert "Traceback" not in err
     code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial-variants", 3)
     assert code == 2 and "--partial-variants needs --partial" in err, err
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial-min-area", 0.3)
+    assert code == 2 and "--partial-min-area needs --partial" in err, err
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial", 1, "--partial-min-area", 0.9)
+    assert code == 2 and "'--partial-min-area'" in err and "Traceback" not in err, err
     assert not (tmp_path / "bad.pt").exists()
+
+
+def test_train_on_small_parts_records_the_smallest_share(dataset, tmp_path):
+    out = tmp_path / "small.pt"
+    code, _, err = _train(dataset, out, tmp_path / "cache", "--partial", 1, "--partial-variants", 2,
+                          "--partial-min-area", 0.25)
+    assert code == 0, err
+    assert read_checkpoint(str(out))["config"]["train"]["partial_min_area"] == 0.25
 
 
 @pytest.mark.data

@@ -84,6 +84,25 @@ def test_variants_alternate_cuts_and_holes_and_refuse_what_cannot_be_cut(bumpy):
         plane_cut(verts, np.zeros((0, 3), np.int64), np.random.default_rng(0))
 
 
+def test_min_area_widens_both_kinds_downwards(bumpy):
+    """partial_shape(min_area=a): cuts and holes keep a share of the area within (a, their own
+    upper bound); small shares appear that the default range leaves out; None is the default."""
+    verts, faces = bumpy
+    total = face_areas(verts, faces).sum()
+    shares = {"cut": [], "holes": []}
+    for seed in range(12):
+        for v in (0, 1):
+            kept, f, kind = partial_shape(verts, faces, np.random.default_rng(seed), v, min_area=0.2)
+            shares[kind].append(face_areas(verts[kept], f).sum() / total)
+    assert 0.2 <= min(shares["cut"]) < 0.5 and max(shares["cut"]) <= 0.8
+    assert 0.2 <= min(shares["holes"]) < 0.6 and max(shares["holes"]) <= 0.9
+    same = [partial_shape(verts, faces, np.random.default_rng(5), 0, min_area=m)[0] for m in (None, 0.5)]
+    assert np.array_equal(*same)  # 0.5 is the cuts' default lower bound
+    for bad in (0.0, 0.8, 1.2):
+        with pytest.raises(InputError, match="smallest share"):
+            partial_shape(verts, faces, np.random.default_rng(0), 0, min_area=bad)
+
+
 def test_a_part_at_its_full_shapes_scale(bumpy):
     """ShapeOps.at_area: a part normalised to unit area, put back to `area` of its full shape:
     lengths by sqrt(area), eigenvalues by 1 / area; the gradients of the coordinate functions

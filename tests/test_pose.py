@@ -79,6 +79,32 @@ def test_best_pose_picks_the_pair_of_frames_with_the_lowest_loss():
     assert float((frames[1][:, 1] + frames[0][:, 1]).abs().max()) < 1e-6  # the same axis, up the other way
 
 
+def test_best_pose_for_a_partial_a_tries_every_principal_axis_as_up():
+    """any_up_a: A's candidates are the six axis_frames (B's stay the two CANDIDATES); a part
+    whose up is its longest axis is found upright, which the two candidates cannot do."""
+    from fmatch_cli.pose import axis_frames, up_name
+
+    xyz, mass = ellipsoid_points()
+
+    class Ops:
+        def __init__(self, xyz):
+            self.xyz, self.mass = xyz, mass
+
+    class Model:
+        def features(self, ops):
+            return ops.xyz
+
+    target = xyz @ axis_frames(xyz, mass, ups=[1])[0]  # up along -e_0, the longest axis
+
+    def loss_fn(model, F_a, F_b, o_a, o_b):
+        return (F_a - target).abs().mean()
+
+    o_a, _, loss, pose = best_pose(Model(), Ops(xyz), Ops(xyz), loss_fn, any_up_a=True)
+    assert pose[0] == 1 and up_name(pose[0]) == "-e0" and loss < 1e-5
+    assert torch.allclose(o_a.xyz, target)
+    assert best_pose(Model(), Ops(xyz), Ops(xyz), loss_fn)[2] > 0.1  # up either way along e_1 only
+
+
 def test_posed_shares_the_operators_and_moves_only_the_coordinates():
     xyz, mass = ellipsoid_points()
 

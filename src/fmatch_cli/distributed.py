@@ -125,7 +125,7 @@ class DistTrainer(Trainer):
             return
         cfg = self.cfg
         partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir, self.device,
-                     on_pool, shard=(self.rank, self.world))
+                     on_pool, shard=(self.rank, self.world), min_area=cfg.partial_min_area)
         self._dist.barrier()
 
     def _fresh_rank_streams(self, *words):

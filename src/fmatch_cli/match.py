@@ -22,7 +22,7 @@ from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap, search,
                    searches_subset, target_subset, to_original, zoomout, zoomout_both)
 from .model_choice import AUTO, choose_model
-from .pose import CANDIDATES, uses_pose
+from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
 
@@ -32,6 +32,7 @@ REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
 DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches
 DEFAULT_FEATURE_AXES = 32  # the features' principal axes joined to the spectral embedding
 DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordinate-input models)
+PARTIAL_ANY_UP = False  # a partial A's frames: any principal axis up, or only the second (either way)
 
 
 @dataclass
@@ -358,12 +359,14 @@ class Matcher:
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
                  sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
-                 coord_weight: float = DEFAULT_COORD_WEIGHT):
+                 coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
-        of scope tta_scope [default: DEFAULT_TTA]."""
+        of scope tta_scope [default: DEFAULT_TTA]. partial_any_up: a canonical-pose model tries
+        every principal axis of a partial A as up (pose.best_pose), not only its second."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
+        self.partial_any_up = partial_any_up
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -414,12 +417,14 @@ class Matcher:
             if partial:  # A at B's scale, as the partial shapes of training (ShapeOps.at_area)
                 ops_a = ops_a.at_area(min(area_ratio, 1.0))
             models = self.partial_models if partial else self.models
-            name, losses, ops_a, ops_b, pose = choose_model(models, ops_a, ops_b, diag_a)
+            any_up = bool(partial) and self.partial_any_up
+            name, losses, ops_a, ops_b, pose = choose_model(models, ops_a, ops_b, diag_a, any_up_a=any_up)
             if losses is not None and len(losses) > 1:
                 info["model_losses"] = losses
             info["model"] = name
             if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
-                info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]]))
+                info["pose"] = dict(a=list(CANDIDATES[pose[0]]), b=list(CANDIDATES[pose[1]])) if not any_up else \
+                    dict(a_up=up_name(pose[0]), b=list(CANDIDATES[pose[1]]))
             # one way for a partial A (no orthogonal map to average with) and for shapes over
             # MAX_TARGETS (there both directions' subset searches would double the map's time)
             large = searches_subset(ops_a.n, mesh_a.faces, MAX_TARGETS) or \

@@ -21,11 +21,13 @@ SAMPLE = 1000
 
 
 @torch.no_grad()
-def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE, seed: int = 0) -> dict:
+def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE, seed: int = 0,
+               any_up_a: bool = False) -> dict:
     """{name: (loss, ops_a, ops_b, pose)}: each model's unsupervised loss on the pair A, B
     (module docstring) and the shapes as that model sees them. For a canonical-pose model
-    (pose.py) the loss is the lowest over the 2 x 2 frame pairs, pose = (frame of A, frame of B);
-    otherwise pose is None. partial_a: the diagonal target (k,) when A is a partial shape of B."""
+    (pose.py) the loss is the lowest over the 2 x 2 frame pairs (6 x 2 with any_up_a: any
+    principal axis of A up, pose.best_pose), pose = (frame of A, frame of B); otherwise pose is
+    None. partial_a: the diagonal target (k,) when A is a partial shape of B."""
     gen = torch.Generator().manual_seed(seed)
     smp_b, smp_a = sample_shape(ops_b, sample, gen), sample_shape(ops_a, sample, gen)
 
@@ -36,7 +38,7 @@ def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE,
     out = {}
     for name, model in models.items():
         if uses_pose(model):
-            o_a, o_b, loss, pose = best_pose(model, ops_a, ops_b, loss_fn)
+            o_a, o_b, loss, pose = best_pose(model, ops_a, ops_b, loss_fn, any_up_a)
         else:
             o_a, o_b, pose = ops_a, ops_b, None
             loss = float(loss_fn(model, model.features(ops_a), model.features(ops_b), ops_a, ops_b))
@@ -49,12 +51,12 @@ def pair_losses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE
     return {n: v[0] for n, v in pair_poses(models, ops_a, ops_b, partial_a, sample, seed).items()}
 
 
-def choose_model(models: dict, ops_a, ops_b, partial_a=None) -> tuple:
+def choose_model(models: dict, ops_a, ops_b, partial_a=None, any_up_a: bool = False) -> tuple:
     """(name, {name: loss} or None, ops_a, ops_b, pose): the model with the lowest pair loss
     and the shapes as it sees them (pair_poses). One model without a pose to choose is taken
     as it is, with no losses computed."""
     if len(models) == 1 and not uses_pose(next(iter(models.values()))):
         return next(iter(models)), None, ops_a, ops_b, None
-    scored = pair_poses(models, ops_a, ops_b, partial_a)
+    scored = pair_poses(models, ops_a, ops_b, partial_a, any_up_a=any_up_a)
     name = min(scored, key=lambda n: scored[n][0])
     return (name, {n: v[0] for n, v in scored.items()}) + scored[name][1:]

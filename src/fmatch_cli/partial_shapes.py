@@ -63,12 +63,21 @@ def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=(0.6, 0.9)):
     raise _failed("geodesic holes", keep)
 
 
-def partial_shape(verts, faces, rng, variant: int):
+CUT_KEEP, HOLES_KEEP = (0.5, 0.8), (0.6, 0.9)  # default shares of the area a part keeps
+
+
+def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None):
     """(kept, faces, kind) of one partial shape: a plane cut for an even `variant`, geodesic
-    holes for an odd one (half of each, as SHREC'16 partial has cuts and holes)."""
+    holes for an odd one (half of each, as SHREC'16 partial has cuts and holes). min_area: the
+    smallest share of the area a part keeps, for both kinds [default: CUT_KEEP, HOLES_KEEP]."""
+    cut_keep, holes_keep = CUT_KEEP, HOLES_KEEP
+    if min_area is not None:
+        if not 0 < min_area < cut_keep[1]:
+            raise InputError(f"the smallest share of area a part keeps must lie in (0, {cut_keep[1]}), not {min_area}")
+        cut_keep, holes_keep = (min_area, cut_keep[1]), (min_area, holes_keep[1])
     if variant % 2 == 0:
-        return (*plane_cut(verts, faces, rng), "cut")
-    return (*geodesic_holes(verts, faces, rng), "holes")
+        return (*plane_cut(verts, faces, rng, keep=cut_keep), "cut")
+    return (*geodesic_holes(verts, faces, rng, keep=holes_keep), "holes")
 
 
 def _arrays(verts, faces):

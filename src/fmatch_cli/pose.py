@@ -84,12 +84,20 @@ def uses_pose(model) -> bool:
     return model.config.get("input_type") == "xyz" and model.config.get("rotation") == "canonical"
 
 
+def up_name(u: int) -> str:
+    """The up of axis_frames' frame u as text: '+e1' is the second principal axis, as it points."""
+    return ("+" if u % 2 == 0 else "-") + f"e{u // 2}"
+
+
 @torch.no_grad()
-def best_pose(model, ops_a, ops_b, loss_fn) -> tuple:
+def best_pose(model, ops_a, ops_b, loss_fn, any_up_a: bool = False) -> tuple:
     """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (CANDIDATES: up
     either way) whose loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 2 + 2 feature
-    passes, 4 losses."""
-    cand_a = [posed(ops_a, R) for R in principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)]
+    passes, 4 losses. any_up_a (a partial A, whose principal axes need not keep the full
+    shape's order): A's candidates are axis_frames, any principal axis up (i indexes them);
+    6 + 2 feature passes, 12 losses."""
+    frames_a = axis_frames(ops_a.xyz, ops_a.mass) if any_up_a else principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)
+    cand_a = [posed(ops_a, R) for R in frames_a]
     cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass, CANDIDATES)]
     F_a = [model.features(o) for o in cand_a]
     F_b = [model.features(o) for o in cand_b]

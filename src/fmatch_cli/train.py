@@ -46,6 +46,7 @@ class TrainConfig:
     bf16: bool = False  # the network's linear layers in bfloat16 autocast (see bf16_supported)
     partial: float = 0.0  # share of the steps whose Y is a partial shape (module docstring)
     partial_variants: int = 4  # partial shapes per training shape in the pool
+    partial_min_area: float | None = None  # smallest area share of a part (partial_shapes.partial_shape)
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
 
 
@@ -130,14 +131,15 @@ class PartialShape:
 
 
 def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
-                 on_done=None, shard: tuple[int, int] | None = None) -> list:
+                 on_done=None, shard: tuple[int, int] | None = None, min_area: float | None = None) -> list:
     """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name: even
     variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape), each from its
     own Generator seeded by (seed, the shape's name, the variant), so a shape's parts do not
     depend on the other shapes; their spectra go through the cache (keyed by content), so a
     later run with the same seed reads them back. on_done(done, total) after each part.
     shard (rank, world): only fill the cache with the parts of index % world == rank (the
-    processes of a run share the work, then all read the whole pool); returns []."""
+    processes of a run share the work, then all read the whole pool); returns [].
+    min_area: the smallest share of its shape's area a part keeps (partial_shapes.partial_shape)."""
     from .cache import SpectralCache
     from .match import mesh_area
     from .mesh import validate
@@ -151,7 +153,7 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
                 continue
             rng = np.random.default_rng([seed, POOL_STREAM, zlib.crc32(name.encode()), v])
             try:
-                kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v)
+                kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v, min_area)
             except InputError as exc:
                 raise InputError(f"{name}: {exc}") from None
             part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
@@ -251,7 +253,7 @@ class Trainer:
         if cfg.partial > 0:
             self._fill_pool_cache(meshes, cache_dir, on_pool)
             self.pool = partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir,
-                                     self.device, on_pool)
+                                     self.device, on_pool, min_area=cfg.partial_min_area)
             self.log(self._pool_summary())
         torch.manual_seed(cfg.seed)  # before the model: its initial weights depend on the seed only
         self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
@@ -314,11 +316,13 @@ class Trainer:
         """Compute the partial pool's spectra ahead of partial_pool (a no-op in one process)."""
 
     def _check_partial_options(self, saved: dict):
-        was = (float(saved.get("partial", 0.0)), int(saved.get("partial_variants", self.cfg.partial_variants)))
-        if was != (self.cfg.partial, self.cfg.partial_variants):
-            warnings.warn(f"{self.out} was trained with --partial {was[0]:g} --partial-variants {was[1]}; "
-                          f"it continues with --partial {self.cfg.partial:g} "
-                          f"--partial-variants {self.cfg.partial_variants}")
+        was = (float(saved.get("partial", 0.0)), int(saved.get("partial_variants", self.cfg.partial_variants)),
+               saved.get("partial_min_area"))
+        now = (self.cfg.partial, self.cfg.partial_variants, self.cfg.partial_min_area)
+        if was != now:
+            area = lambda a: "" if a is None else f" --partial-min-area {a:g}"
+            warnings.warn(f"{self.out} was trained with --partial {was[0]:g} --partial-variants {was[1]}{area(was[2])}; "
+                          f"it continues with --partial {now[0]:g} --partial-variants {now[1]}{area(now[2])}")
 
     def _pool_summary(self) -> str:
         parts = [p for ps in self.pool for p in ps]
@@ -362,7 +366,7 @@ class Trainer:
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
                                 partial=self.cfg.partial, partial_variants=self.cfg.partial_variants,
-                                wall_seconds=round(self.elapsed, 1), validation=self.val_history))
+                                partial_min_area=self.cfg.partial_min_area, wall_seconds=round(self.elapsed, 1), validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
     def _pair(self) -> tuple[int, int]:
