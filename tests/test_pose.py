@@ -156,6 +156,13 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
     off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, coord_weight=0.0).match(a, b)
     assert off.info["coord_weight"] == 0.0
+    # a partial A with every principal axis as a candidate up: reported as the axis it took
+    anyup = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, partial_any_up=True)
+    part = anyup.match(a, b, partial=True, coverage=False)
+    assert part.info["pose"]["a_up"] in {s + f"e{i}" for s in "+-" for i in range(3)}
+    assert tuple(part.info["pose"]["b"]) in CANDIDATES
+    assert "a_up" not in Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(
+        a, b, partial=True, coverage=False).info["pose"]
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():
