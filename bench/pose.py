@@ -30,7 +30,7 @@ from accuracy import cpu_name, ground_truth, val_pairs  # noqa: E402
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, network_p2p  # noqa: E402
+from fmatch_cli.match import Matcher, coord_weight_for, network_p2p  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.model_choice import pair_poses  # noqa: E402
 from fmatch_cli.pose import posed, training_frame  # noqa: E402
@@ -61,6 +61,7 @@ def main():
         sys.exit(f"benchmark data not found at {args.data} (set FMATCH_DATA)")
     matcher = Matcher(args.model, tta=0)
     model = matcher.model
+    coord = coord_weight_for(model, matcher.coord_weight)  # the coordinate prior, as in match
     rng = np.random.default_rng(args.seed)
     rows = []
     with torch.no_grad(), tempfile.TemporaryDirectory() as work:
@@ -70,7 +71,8 @@ def main():
             up = [posed(o, training_frame(o.xyz, o.mass)) for o in (ops_a, ops_b)]
             row = dict(pair=f"{os.path.basename(a)} {os.path.basename(b)}")
             for name, (oa, ob) in (("upright", up), ("chosen", pair_poses({"m": model}, ops_a, ops_b)["m"][1:3])):
-                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mesh_b.faces, faces_a=mesh_a.faces)[0]
+                p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mesh_b.faces, faces_a=mesh_a.faces,
+                                  coord_weight=coord)[0]  # as fmatch match makes the map
                 row[name] = error(to_original(p2p.numpy(), mesh_a, mesh_b), a, b, ga, gb)
                 if name == "chosen":
                     # the same up (e_1, the y column) as the upright frames; e_0's sign is free
