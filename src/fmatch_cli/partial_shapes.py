@@ -16,9 +16,10 @@ import numpy as np
 from .errors import InputError
 
 MAX_TRIES = 200
+CUT_KEEP, HOLES_KEEP = (0.5, 0.8), (0.6, 0.9)  # default shares of the area a part keeps
 
 
-def plane_cut(verts, faces, rng, keep=(0.5, 0.8)):
+def plane_cut(verts, faces, rng, keep=CUT_KEEP):
     """(kept vertex indices (m,), faces (g, 3) into them): the largest piece on one side of a
     random plane through the shape (a random direction, its height at a random quantile of the
     vertices' heights), holding a fraction of the area within `keep`."""
@@ -34,7 +35,7 @@ def plane_cut(verts, faces, rng, keep=(0.5, 0.8)):
     raise _failed("plane cut", keep)
 
 
-def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=(0.6, 0.9)):
+def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=HOLES_KEEP):
     """(kept vertex indices (m,), faces (g, 3) into them): the shape less the vertices within
     one radius of 1-3 random centres (`n_holes`, inclusive), distances along the edge graph;
     the radius removes a random share of the area drawn from 1 - `keep`, and the largest
@@ -61,9 +62,6 @@ def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=(0.6, 0.9)):
         if out is not None:
             return out
     raise _failed("geodesic holes", keep)
-
-
-CUT_KEEP, HOLES_KEEP = (0.5, 0.8), (0.6, 0.9)  # default shares of the area a part keeps
 
 
 def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None):

@@ -366,7 +366,8 @@ class Trainer:
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
                                 partial=self.cfg.partial, partial_variants=self.cfg.partial_variants,
-                                partial_min_area=self.cfg.partial_min_area, wall_seconds=round(self.elapsed, 1), validation=self.val_history))
+                                partial_min_area=self.cfg.partial_min_area, wall_seconds=round(self.elapsed, 1),
+                                validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
     def _pair(self) -> tuple[int, int]:
