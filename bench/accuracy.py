@@ -203,7 +203,7 @@ def merge_parts(results) -> dict:
                 continue
             total = sum(p["pairs"] for p in parts.values())
             row = dict(parts[1], pairs=total, command=parts[1]["command"].replace(f" --zoomout-part 1/{n}", "")
-                       .replace(f" --tta-part 1/{n}", ""))
+                       .replace(f" --tta-part 1/{n}", "").replace(f" --network-part 1/{n}", ""))
             for key in ("per_pair", "per_pair_tta_steps", "per_pair_tta_loss_first", "seconds", "confidence", "residuals"):
                 if key in row:
                     row[key] = [None] * total
@@ -289,6 +289,9 @@ def main():
     ap.add_argument("--tta-part", default=None,
                     help="I/N: the TTA row measures every N-th pair of its sample from the I-th (1-based), "
                          "stored as its own row, so N processes can share a long TTA run")
+    ap.add_argument("--network-part", default=None,
+                    help="I/N: the no-TTA row measures every N-th pair from the I-th (1-based), stored as its own "
+                         "row; --merge-parts joins the N rows into one")
     ap.add_argument("--zoomout-part", default=None,
                     help="I/N: the zoomout row measures every N-th of its pairs from the I-th (1-based), stored as "
                          "its own row; --merge-parts joins the N rows into one")
@@ -341,8 +344,11 @@ def main():
         rows = {}  # the rows measured now; the others stay as accuracy.json has them when this one ends
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
-            rows[f"fmatch ({model} model), no TTA"] = dict(run(Matcher(model, tta=0, cache_dir=cache), pairs, "no TTA"),
-                                                          command=cmd)
+            sub, label = pairs, f"fmatch ({model} model), no TTA"
+            if args.network_part:
+                i, n = (int(x) for x in args.network_part.split("/"))
+                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            rows[label] = dict(run(Matcher(model, tta=0, cache_dir=cache), sub, "no TTA"), command=cmd)
         if "tta" in methods and args.tta != 0 and args.tta_pairs > 0:
             sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
             policy = tta_policy(args.tta_policy)

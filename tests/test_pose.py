@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from fmatch_cli.checkpoint import save_checkpoint
-from fmatch_cli.match import Matcher
+from fmatch_cli.match import DEFAULT_DEFORM, Matcher
 from fmatch_cli.mesh import load_mesh
 from fmatch_cli.nn.diffusion_net import random_pose_jitter
 from fmatch_cli.nn.model import FMatchModel
@@ -153,16 +153,19 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
         assert tuple(res.info["pose"]["a"]) in CANDIDATES and tuple(res.info["pose"]["b"]) in CANDIDATES
         assert res.info["coord_weight"] == 1.0  # the coordinate prior, in the canonical frames
+        assert res.info["deform"] == [list(st) for st in DEFAULT_DEFORM]  # and the deformation refinement
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
     off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, coord_weight=0.0).match(a, b)
-    assert off.info["coord_weight"] == 0.0
+    assert off.info["coord_weight"] == 0.0 and off.info["deform"] == []  # it needs the prior
+    assert Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, deform=None).match(a, b).info["deform"] == []
     # a partial A with every principal axis as a candidate up: reported as the axis it took
     anyup = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, partial_any_up=True)
     part = anyup.match(a, b, partial=True, coverage=False)
     assert part.info["pose"]["a_up"] in {s + f"e{i}" for s in "+-" for i in range(3)}
     assert tuple(part.info["pose"]["b"]) in CANDIDATES
-    assert "a_up" not in Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(
-        a, b, partial=True, coverage=False).info["pose"]
+    part = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(a, b, partial=True, coverage=False)
+    assert "a_up" not in part.info["pose"]
+    assert part.info["deform"] == []  # full pairs only
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():

@@ -347,6 +347,10 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="Weight of the shapes' canonical-pose coordinates, A turned to B's heading (a partial A "
                    "also moved to its place), in the map's searches; coordinate-input models (smal, "
                    "smal_partial) only (0: features alone; docs/pose.md).")
+@click.option("--deform/--no-deform", default=True, show_default=True,
+              help="Deformation refinement for full pairs of coordinate-input models (shapes up to 20000 "
+                   "vertices): A moved onto B along the map by a smooth displacement, then the map refined "
+                   "again with the coordinates weighing more, in two stages (docs/pose.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
@@ -376,7 +380,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options()
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, one_way, nearest, both, both_old, fmap, partial,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, one_way, nearest, both, both_old, fmap, partial,
           as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -387,7 +391,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
 
     from .confidence import LOW_CONFIDENCE, low_confidence_warning
     from .io_maps import check_writable, write_map, write_text_atomic
-    from .match import Matcher, batch_jobs, resolve_pairs, run_batch
+    from .match import DEFAULT_DEFORM, Matcher, batch_jobs, resolve_pairs, run_batch
     from .match import shard as take_shard
     from .train import select_device
 
@@ -398,7 +402,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     given = _given_options(click.get_current_context())
     if method == "zoomout":
         network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--coord-weight",
-                                    "--refine", "--one-way", "--nearest") if o in given]
+                                    "--refine", "--deform", "--one-way", "--nearest") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
@@ -407,7 +411,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
                   refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
-                  coord_weight=coord_weight)
+                  coord_weight=coord_weight, deform=None if not deform else DEFAULT_DEFORM)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

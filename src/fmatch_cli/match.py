@@ -17,6 +17,7 @@ import torch
 from . import axiomatic, confidence
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
+from .deform import smooth_displacement
 from .errors import FmatchError
 from .losses import pair_loss, partial_diag, sample_shape
 from .maps import (MAX_TARGETS, feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap, search,
@@ -32,6 +33,9 @@ REFINE_STEP = 80  # its growth per iteration (40, 120, 200)
 DEFAULT_FEATURE_WEIGHT = 6.0  # features' weight in the refinement's searches
 DEFAULT_FEATURE_AXES = 32  # the features' principal axes joined to the spectral embedding
 DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordinate-input models)
+# the deformation refinement's stages (eigenfunctions of the displacement, coordinate weight), full
+# pairs of a canonical-pose model (deform.py, docs/pose.md)
+DEFAULT_DEFORM = ((30, 128.0), (100, 256.0))
 PARTIAL_ANY_UP = False  # a partial A's frames: any principal axis up, or only the second (either way)
 
 
@@ -293,7 +297,8 @@ def coord_weight_for(model, weight: float = DEFAULT_COORD_WEIGHT) -> float:
 def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_targets: int = MAX_TARGETS,
                 refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT,
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = REFINE_STEP,
-                axes: int = DEFAULT_FEATURE_AXES, coord_weight: float = 0.0, coord_shift: bool = False):
+                axes: int = DEFAULT_FEATURE_AXES, coord_weight: float = 0.0, coord_shift: bool = False,
+                deform=(), aligned: bool = False):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -309,13 +314,35 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     B's heading by the feature map (heading_aligned), join every search times coord_weight:
     a prior that keeps apart front and hind parts, which the features can confuse across body
     types. coord_shift (a partial A): A is also moved to where the feature map puts it
-    (heading_aligned's shift)."""
+    (heading_aligned's shift).
+
+    deform (with coord_weight > 0): stages (m, w) of the deformation refinement (deform.py):
+    A's aligned coordinates moved along the map by its displacement low-passed to m
+    eigenfunctions, then the refinement run again with coordinate weight w. aligned: A's
+    coordinates are already in B's frame (no heading test)."""
+    maps = _network_maps(F_a, F_b, ops_a, ops_b, faces_b, max_targets, refine, feature_weight, bijective, faces_a,
+                         sinkhorn, step, axes, coord_weight, coord_shift, aligned)
+    if not deform or coord_weight <= 0:
+        return maps[:3]
+    X_a = maps[3]
+    for m, w in deform:  # each stage runs the whole refinement again (one iteration at all k alone does worse)
+        moved = dataclasses.replace(ops_a, xyz=smooth_displacement(X_a, ops_b.xyz[maps[0]], ops_a.evecs,
+                                                                   ops_a.evecs_trans, m))
+        maps = _network_maps(F_a, F_b, moved, ops_b, faces_b, max_targets, refine, feature_weight, bijective,
+                             faces_a, sinkhorn, step, axes, w, False, True)
+    return maps[:3]
+
+
+def _network_maps(F_a, F_b, ops_a, ops_b, faces_b, max_targets, refine, feature_weight, bijective, faces_a,
+                  sinkhorn, step, axes, coord_weight, coord_shift, aligned):
+    """network_p2p's maps, and A's coordinates as its searches used them (None without them)."""
+    X_a = None
     emb_a, emb_b = (feature_embedding(F_a, F_b, dims=axes, weight=feature_weight) if refine and feature_weight > 0
                     else (None, None))
     if coord_weight > 0:
         X_b = ops_b.xyz
-        p0 = _feature_map(F_a, F_b, faces_b, max_targets)
-        X_a = heading_aligned(ops_a.xyz, X_b, ops_a.mass, p0, shift=coord_shift)
+        X_a = ops_a.xyz if aligned else \
+            heading_aligned(ops_a.xyz, X_b, ops_a.mass, _feature_map(F_a, F_b, faces_b, max_targets), shift=coord_shift)
         ca, cb = coord_weight * X_a, coord_weight * X_b
         unit = torch.nn.functional.normalize
         P_a, P_b = torch.cat([unit(F_a, dim=-1), ca], 1), torch.cat([unit(F_b, dim=-1), cb], 1)  # (n, c + 3)
@@ -335,21 +362,21 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
 
     if not refine:
         p2p_ab = first()
-        return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None
+        return p2p_ab, p2p_to_fmap(p2p_ab, ops_a.evecs_trans, ops_b.evecs), None, X_a
     k = ops_a.evecs.shape[1]
     if not bijective:
         p2p_ab, k0 = first(), min(refine, k)
         C_ba = p2p_to_fmap(p2p_ab, ops_a.evecs_trans[:k0], ops_b.evecs[:, :k0])
         p2p_ab, C_ba = zoomout(C_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans, k, step=step,
                                faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b)
-        return p2p_ab, C_ba, None
+        return p2p_ab, C_ba, None, X_a
     p2p_ab, p2p_ba = firsts()
     p2p_ab, p2p_ba, C_ba = zoomout_both(p2p_ab, p2p_ba, ops_a.evecs, ops_b.evecs, ops_a.evecs_trans,
                                         ops_b.evecs_trans, refine, k, step=step, faces_a=faces_a,
                                         faces_b=faces_b, max_targets=max_targets, emb_a=emb_a, emb_b=emb_b,
                                         mass_a=ops_a.mass if sinkhorn else None,
                                         mass_b=ops_b.mass if sinkhorn else None)
-    return p2p_ab, C_ba, p2p_ba
+    return p2p_ab, C_ba, p2p_ba, X_a
 
 
 class Matcher:
@@ -359,14 +386,17 @@ class Matcher:
                  device="cpu", cache_dir=None, sample: int = 1000, k: int | None = None, tta_scope: str = "last",
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
                  sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
-                 coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP):
+                 coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP,
+                 deform=DEFAULT_DEFORM):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
         of scope tta_scope [default: DEFAULT_TTA]. partial_any_up: a canonical-pose model tries
-        every principal axis of a partial A as up (pose.best_pose), not only its second."""
+        every principal axis of a partial A as up (pose.best_pose), not only its second. deform:
+        the deformation refinement's stages for full pairs of a canonical-pose model with the
+        coordinate prior on, both shapes up to MAX_TARGETS vertices (network_p2p; () or None: off)."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
-        self.partial_any_up = partial_any_up
+        self.partial_any_up, self.deform = partial_any_up, tuple(tuple(st) for st in deform or ())
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -434,7 +464,8 @@ class Matcher:
             coord = coord_weight_for(models[name], self.coord_weight)
             opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
                         sinkhorn=self.sinkhorn and bijective,  # the plan ends the both-ways refinement only
-                        coord_weight=coord, coord_shift=bool(partial))
+                        coord_weight=coord, coord_shift=bool(partial),
+                        deform=[list(st) for st in self.deform] if coord > 0 and not (partial or large) else [])
 
             def read_map(F_a, F_b):
                 with torch.no_grad():
