@@ -80,6 +80,8 @@ def main():
                     help="Matcher's coord_weight, the coordinate prior of canonical-pose models [default: its default]")
     ap.add_argument("--any-up", choices=("0", "1"), default=None,
                     help="Matcher's partial_any_up: every principal axis of a part as up [default: its default]")
+    ap.add_argument("--deform", choices=("0", "1"), default=None,
+                    help="Matcher's partial_deform: the deformation refinement for the parts too [default: its default]")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -89,6 +91,8 @@ def main():
         opts["coord_weight"] = args.coord_weight
     if args.any_up is not None:
         opts["partial_any_up"] = args.any_up == "1"
+    if args.deform is not None:
+        opts["partial_deform"] = args.deform == "1"
     matcher = Matcher(model=args.model, tta=tta, **opts)
     results = {}
     with tempfile.TemporaryDirectory() as work:
@@ -106,7 +110,8 @@ def main():
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
     label = args.label or (f"model {args.model}, TTA {args.tta}"
                            + ("" if args.min_area is None else f", min area {args.min_area:g}")
-                           + ("" if args.any_up is None else f", any up {args.any_up}"))
+                           + ("" if args.any_up is None else f", any up {args.any_up}")
+                           + ("" if args.deform is None else f", deform {args.deform}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}

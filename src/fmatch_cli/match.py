@@ -36,7 +36,8 @@ DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordi
 # the deformation refinement's stages (eigenfunctions of the displacement, coordinate weight), full
 # pairs of a canonical-pose model (deform.py, docs/pose.md)
 DEFAULT_DEFORM = ((30, 128.0), (100, 256.0))
-PARTIAL_ANY_UP = False  # a partial A's frames: any principal axis up, or only the second (either way)
+PARTIAL_ANY_UP = False
+PARTIAL_DEFORM = False  # the deformation refinement for a partial A too  # a partial A's frames: any principal axis up, or only the second (either way)
 
 
 @dataclass
@@ -387,16 +388,18 @@ class Matcher:
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
                  sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
                  coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP,
-                 deform=DEFAULT_DEFORM):
+                 deform=DEFAULT_DEFORM, partial_deform: bool = PARTIAL_DEFORM):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
         of scope tta_scope [default: DEFAULT_TTA]. partial_any_up: a canonical-pose model tries
         every principal axis of a partial A as up (pose.best_pose), not only its second. deform:
         the deformation refinement's stages for full pairs of a canonical-pose model with the
-        coordinate prior on, both shapes up to MAX_TARGETS vertices (network_p2p; () or None: off)."""
+        coordinate prior on, both shapes up to MAX_TARGETS vertices (network_p2p; () or None: off);
+        partial_deform: for a partial A too."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
         self.partial_any_up, self.deform = partial_any_up, tuple(tuple(st) for st in deform or ())
+        self.partial_deform = partial_deform
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -465,7 +468,8 @@ class Matcher:
             opts = dict(refine=self.refine, feature_weight=self.feature_weight, bijective=bijective,
                         sinkhorn=self.sinkhorn and bijective,  # the plan ends the both-ways refinement only
                         coord_weight=coord, coord_shift=bool(partial),
-                        deform=[list(st) for st in self.deform] if coord > 0 and not (partial or large) else [])
+                        deform=[list(st) for st in self.deform]
+                        if coord > 0 and not large and (self.partial_deform or not partial) else [])
 
             def read_map(F_a, F_b):
                 with torch.no_grad():
