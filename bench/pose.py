@@ -72,7 +72,7 @@ def main():
             row = dict(pair=f"{os.path.basename(a)} {os.path.basename(b)}")
             for name, (oa, ob) in (("upright", up), ("chosen", pair_poses({"m": model}, ops_a, ops_b)["m"][1:3])):
                 p2p = network_p2p(model.features(oa), model.features(ob), oa, ob, mesh_b.faces, faces_a=mesh_a.faces,
-                                  coord_weight=coord)[0]  # as fmatch match makes the map
+                                  coord_weight=coord, deform=matcher.deform)[0]  # as fmatch match makes the map
                 row[name] = error(to_original(p2p.numpy(), mesh_a, mesh_b), a, b, ga, gb)
                 if name == "chosen":
                     # the same up (e_1, the y column) as the upright frames; e_0's sign is free
