@@ -1,5 +1,6 @@
 """pose: principal-axis frames of coordinate-input models, and matching that does not depend
 on a file's axes with such a model."""
+import json
 import math
 import os
 
@@ -13,7 +14,7 @@ from fmatch_cli.nn.diffusion_net import random_pose_jitter
 from fmatch_cli.nn.model import FMatchModel
 from fmatch_cli.pose import CANDIDATES, SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
 
-from conftest import EXAMPLES, write_mesh
+from conftest import EXAMPLES, run_cli, write_mesh
 from test_invariance import random_rotation
 
 torch.set_num_threads(1)
@@ -158,6 +159,11 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, coord_weight=0.0).match(a, b)
     assert off.info["coord_weight"] == 0.0 and off.info["deform"] == []  # it needs the prior
     assert Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, deform=None).match(a, b).info["deform"] == []
+    for flag, stages in (("--deform", [list(st) for st in DEFAULT_DEFORM]), ("--no-deform", [])):
+        code, out, err = run_cli("match", a, b, "-o", str(tmp_path / "m.txt"), "--model", path, "--tta", "0",
+                                 "--refine", "0", "--cache-dir", str(tmp_path / "cache"), "--json", "-q", flag)
+        assert code == 0, err
+        assert json.loads(out)["deform"] == stages
     # a partial A with every principal axis as a candidate up: reported as the axis it took
     anyup = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, partial_any_up=True)
     part = anyup.match(a, b, partial=True, coverage=False)

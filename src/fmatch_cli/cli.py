@@ -411,7 +411,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
                   refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
-                  coord_weight=coord_weight, deform=None if not deform else DEFAULT_DEFORM)
+                  coord_weight=coord_weight, deform=DEFAULT_DEFORM if deform else ())
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

@@ -36,8 +36,8 @@ DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordi
 # the deformation refinement's stages (eigenfunctions of the displacement, coordinate weight), full
 # pairs of a canonical-pose model (deform.py, docs/pose.md)
 DEFAULT_DEFORM = ((30, 128.0), (100, 256.0))
-PARTIAL_ANY_UP = False
-PARTIAL_DEFORM = False  # the deformation refinement for a partial A too  # a partial A's frames: any principal axis up, or only the second (either way)
+PARTIAL_ANY_UP = False  # a partial A's frames: any principal axis up, or only the second (either way)
+PARTIAL_DEFORM = False  # the deformation refinement for a partial A too (docs/pose.md: too little gain)
 
 
 @dataclass
