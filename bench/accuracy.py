@@ -227,6 +227,15 @@ def merge_parts(results) -> dict:
     return out
 
 
+def part_of(pairs, label, spec):
+    """(every N-th pair from the I-th, 'LABEL, part I/N') for spec 'I/N' (1-based), the rows
+    merge_parts joins; (pairs, label) without a spec."""
+    if not spec:
+        return pairs, label
+    i, n = (int(x) for x in spec.split("/"))
+    return pairs[i - 1::n], f"{label}, part {i}/{n}"
+
+
 def _store(res_path, ds, rows) -> dict:
     """Write the rows just measured for one dataset into accuracy.json as it is now (other runs
     may be going on beside this one), atomically; returns the whole file's results."""
@@ -344,26 +353,19 @@ def main():
         rows = {}  # the rows measured now; the others stay as accuracy.json has them when this one ends
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
-            sub, label = pairs, f"fmatch ({model} model), no TTA"
-            if args.network_part:
-                i, n = (int(x) for x in args.network_part.split("/"))
-                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            sub, label = part_of(pairs, f"fmatch ({model} model), no TTA", args.network_part)
             rows[label] = dict(run(Matcher(model, tta=0, cache_dir=cache), sub, "no TTA"), command=cmd)
         if "tta" in methods and args.tta != 0 and args.tta_pairs > 0:
             sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
             policy = tta_policy(args.tta_policy)
             if args.tta_policy:
                 label += f" ({args.tta_policy})"
-            if args.tta_part:
-                i, n = (int(x) for x in args.tta_part.split("/"))
-                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            sub, label = part_of(sub, label, args.tta_part)
             rows[label] = dict(
                 run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd)
         if "zoomout" in methods and args.zoomout_pairs > 0:
             sub, label = subset(pairs, args.zoomout_pairs), ZOOMOUT_ROW
-            if args.zoomout_part:
-                i, n = (int(x) for x in args.zoomout_part.split("/"))
-                sub, label = sub[i - 1::n], f"{label}, part {i}/{n}"
+            sub, label = part_of(sub, label, args.zoomout_part)
             rows[label] = dict(run(Matcher(method="zoomout", cache_dir=cache), sub, "zoomout"), command=cmd)
         if ds in PAPER and not args.val:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
