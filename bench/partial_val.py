@@ -42,26 +42,68 @@ def training_names(data, ds):
         return [ln.strip() for ln in fh if ln.strip()]
 
 
-def partial_pairs(data, ds, n_pairs, work, min_area=None):
+def random_rotation(rng):
+    """(3, 3) a proper rotation drawn uniformly (QR of a Gaussian matrix, signs fixed)."""
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def partial_pairs(data, ds, n_pairs, work, min_area=None, target="other", rotate=False):
     """[(kind, partial X path, full Y path, gt_a (on the part), gt_b (on Y))]: n_pairs pairs
-    of distinct training shapes, each with one plane cut and one shape with holes of X."""
+    of distinct training shapes, each with one plane cut and one shape with holes of X.
+    target: Y another training shape ("other"), X itself in its own pose ("same", as half of
+    SHREC'16's parts are cut from their full shape), or another pose of X's subject ("subject",
+    FAUST_r's people; another shape for SMAL_r). rotate: the part's file is turned and moved at
+    random (a scan in its own frame)."""
     root = os.path.join(data, "FAUST_r" if ds == "faust" else "SMAL_r")
     names = training_names(data, ds)
     rng = np.random.default_rng([SEED, len(ds)])
+    turn = np.random.default_rng([SEED, len(ds), 1])
     out = []
     for i in range(n_pairs):
         x, y = (names[j] for j in rng.choice(len(names), size=2, replace=False))
+        if target == "same":
+            y = x
+        elif target == "subject" and ds == "faust":
+            j = int(x[-3:])
+            y = f"tr_reg_{10 * (j // 10) + (j % 10 + 1 + int(turn.integers(9))) % 10:03d}"
         mx = load_mesh(os.path.join(root, "off", x + ".off"))
         vx = read_vertex_list(os.path.join(root, "corres", x + ".vts"))
         vy = read_vertex_list(os.path.join(root, "corres", y + ".vts"))
         for variant in (0, 1):
             kept, faces, kind = partial_shape(mx.vertices, mx.faces, rng, variant, min_area)
             path = os.path.join(work, f"{ds}_{x}_{kind}{i}.off")
-            write_off(path, mx.vertices[kept], faces)
+            verts = mx.vertices[kept]
+            if rotate:
+                verts = verts @ random_rotation(turn).T + turn.normal(size=3)
+            write_off(path, verts, faces)
             pos = np.full(mx.n_original, -1)
             pos[mx.kept[kept]] = np.arange(len(kept))
             inside = pos[vx] >= 0
             out.append((kind, path, os.path.join(root, "off", y + ".off"), pos[vx][inside], vy[inside]))
+    return out
+
+
+def replay_rigid(results, thresholds, base="model auto, TTA 0, min area 0.2"):
+    """{target: [mean error per threshold]} and the means over every part: each part's error with
+    the rigid registration always used (--rigid 1e9, whose rows record the residuals) where its
+    residual is below the threshold, else without it (--rigid 0), for the targets both were run on
+    ("subject": FAUST_r only, SMAL_r's being the "other" pairs)."""
+    targets = {"same, rotated": ", target same, rotated", "other": "", "subject": ", target subject"}
+    out, every = {}, [[] for _ in thresholds]
+    for name, tag in targets.items():
+        on, off = results.get(f"{base}{tag}, rigid 1e+09"), results.get(f"{base}{tag}, rigid 0")
+        if not on or not off:
+            continue
+        keys = [k for k in on["errors"] if name != "subject" or k.startswith("faust")]
+        out[name] = []
+        for j, th in enumerate(thresholds):
+            vals = [e if r["residual"] < th else b for k in keys
+                    for r, e, b in zip(on["rigid"][k], on["errors"][k], off["errors"][k])]
+            out[name].append(float(np.mean(vals)))
+            every[j] += vals
+    out["all"] = [float(np.mean(v)) for v in every]
     return out
 
 
@@ -82,7 +124,25 @@ def main():
                     help="Matcher's partial_any_up: every principal axis of a part as up [default: its default]")
     ap.add_argument("--deform", choices=("0", "1"), default=None,
                     help="Matcher's partial_deform: the deformation refinement for the parts too [default: its default]")
+    ap.add_argument("--target", choices=("other", "same", "subject"), default="other",
+                    help="the full shape a part is matched to: another training shape, its own, or "
+                         "another pose of its subject (partial_pairs)")
+    ap.add_argument("--rotate", action="store_true", help="each part's file turned and moved at random")
+    ap.add_argument("--rigid", type=float, default=None,
+                    help="Matcher's partial_rigid: the rigid registration's trust threshold, 0 off [default: its default]")
+    ap.add_argument("--rigid-weight", type=float, default=None, help="Matcher's rigid_weight [default: its default]")
+    ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
+                    help="print the mean error per trust threshold of the rigid registration, replayed on the "
+                         "--rigid 1e9 and --rigid 0 rows of partial_val.json (replay_rigid); nothing is matched")
     args = ap.parse_args()
+    if args.replay_rigid:
+        ths = [float(x) for x in args.replay_rigid.split(",")]
+        with open(os.path.join(HERE, "results", "partial_val.json")) as fh:
+            table = replay_rigid(json.load(fh), ths)
+        print("threshold " + " ".join(f"{t:>7g}" for t in ths))
+        for name, vals in table.items():
+            print(f"{name:>9} " + " ".join(f"{v:7.2f}" for v in vals))
+        return
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     tta = args.tta if args.tta == "auto" else int(args.tta)
@@ -93,29 +153,40 @@ def main():
         opts["partial_any_up"] = args.any_up == "1"
     if args.deform is not None:
         opts["partial_deform"] = args.deform == "1"
+    if args.rigid is not None:
+        opts["partial_rigid"] = args.rigid
+    if args.rigid_weight is not None:
+        opts["rigid_weight"] = args.rigid_weight
     matcher = Matcher(model=args.model, tta=tta, **opts)
-    results = {}
+    results, rigid = {}, {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):
-            for kind, a, b, gt_a, gt_b in partial_pairs(args.data, ds, args.pairs, work, args.min_area):
+            for kind, a, b, gt_a, gt_b in partial_pairs(args.data, ds, args.pairs, work, args.min_area,
+                                                        args.target, args.rotate):
                 t = time.perf_counter()
                 res = matcher.match(a, b, partial=True, coverage=False)
                 mb = load_mesh(b)
                 err = 100 * float(geodesic_errors(mb.vertices[mb.to_cleaned], mb.kept[mb.faces], res.p2p_ab,
                                                   gt_a, gt_b).mean())
                 results.setdefault(f"{ds} {kind}", []).append(err)
+                rigid.setdefault(f"{ds} {kind}", []).append(res.info.get("rigid"))
                 print(f"  {ds} {kind} {os.path.basename(a)} -> {os.path.basename(b)}: {err:.2f} "
-                      f"(model {res.info.get('model')}, pose {res.info.get('pose')}, "
+                      f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "
                       f"{time.perf_counter() - t:.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
     label = args.label or (f"model {args.model}, TTA {args.tta}"
                            + ("" if args.min_area is None else f", min area {args.min_area:g}")
                            + ("" if args.any_up is None else f", any up {args.any_up}")
-                           + ("" if args.deform is None else f", deform {args.deform}"))
+                           + ("" if args.deform is None else f", deform {args.deform}")
+                           + ("" if args.target == "other" else f", target {args.target}")
+                           + (", rotated" if args.rotate else "")
+                           + ("" if args.rigid is None else f", rigid {args.rigid:g}")
+                           + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}
-    old[label] = dict(summary=summary, errors={k: [round(e, 3) for e in v] for k, v in results.items()})
+    old[label] = dict(summary=summary, errors={k: [round(e, 3) for e in v] for k, v in results.items()},
+                      rigid=rigid)
     tmp = out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(old, fh, indent=1)

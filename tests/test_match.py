@@ -358,6 +358,38 @@ class TestShippedModel(unittest.TestCase):
             learned = model.learned()
             self.assertTrue(0 < learned["gamma"] <= 1 and learned["lambda_"] > 0)
 
+    def test_a_part_in_its_full_shapes_pose_is_placed_by_the_rigid_fit(self):
+        """The upper half of the CC0 rest human, turned and moved at random, matched to the whole
+        rest human (a part in its full shape's pose, in another frame): the rigid registration
+        finds the motion (residual ~0 vertex spacings) and the map searched again with the moved
+        coordinates is nearly exact; without it the map is the partial model's alone."""
+        mesh = load_mesh(REST)
+        v, f = mesh.vertices, mesh.faces
+        up = int(np.argmax(np.ptp(v, axis=0)))
+        keep = v[f].mean(1)[:, up] > np.median(v[:, up])
+        used = np.unique(f[keep])
+        pos = np.full(len(v), -1)
+        pos[used] = np.arange(len(used))
+        q, r = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))
+        q = q * np.sign(np.diag(r))
+        q = q if np.linalg.det(q) > 0 else -q
+        with tempfile.TemporaryDirectory() as d:
+            part = os.path.join(d, "upper.obj")
+            trimesh.Trimesh(v[used] @ q.T + np.array([0.3, -0.2, 1.0]), pos[f[keep]], process=False).export(part)
+            errs = {}
+            for rigid in (None, 0):
+                opts = {} if rigid is None else dict(partial_rigid=rigid)
+                res = Matcher(tta=0, cache_dir=os.path.join(d, "c"), **opts).match(part, REST)
+                self.assertTrue(res.info["partial"])
+                errs[rigid] = geodesic_errors(v, f, res.p2p_ab, np.arange(len(used)), used).mean() * 100
+                if rigid is None:
+                    self.assertTrue(res.info["rigid"]["used"])
+                    self.assertLess(res.info["rigid"]["residual"], 0.05)
+                else:
+                    self.assertNotIn("rigid", res.info)
+        self.assertLess(errs[None], 0.5)
+        self.assertLess(errs[None], errs[0])
+
     def test_refinement_and_the_large_mesh_path(self):
         """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
         good feature map, refining both directions together improves on one way, ending with the

@@ -172,6 +172,13 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     part = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(a, b, partial=True, coverage=False)
     assert "a_up" not in part.info["pose"]
     assert part.info["deform"] == []  # full pairs only
+    assert set(part.info["rigid"]) == {"residual", "start", "used"}  # the rigid registration of a part
+    for flag in ("--rigid", "--no-rigid"):
+        code, out, err = run_cli("match", a, b, "-o", str(tmp_path / "m.txt"), "--model", path, "--tta", "0",
+                                 "--refine", "0", "--cache-dir", str(tmp_path / "cache"), "--json", "-q",
+                                 "--partial", flag)
+        assert code == 0, err
+        assert ("rigid" in json.loads(out)) == (flag == "--rigid")
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():

@@ -351,6 +351,11 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="Deformation refinement for full pairs of coordinate-input models (shapes up to 20000 "
                    "vertices): A moved onto B along the map by a smooth displacement, then the map refined "
                    "again with the coordinates weighing more, in two stages (docs/pose.md).")
+@click.option("--rigid/--no-rigid", default=True, show_default=True,
+              help="For a partial A: register A rigidly onto B (trimmed ICP from the map's fit, the motion "
+                   "most of the map agrees with, and the files' own frame); where A then lies on B (residual "
+                   "under 1.3 vertex spacings), match again with the moved coordinates weighing heavily "
+                   "(docs/partial.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
@@ -380,7 +385,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options()
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, one_way, nearest, both, both_old, fmap, partial,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, rigid, one_way, nearest, both, both_old, fmap, partial,
           as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -391,7 +396,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
 
     from .confidence import LOW_CONFIDENCE, low_confidence_warning
     from .io_maps import check_writable, write_map, write_text_atomic
-    from .match import DEFAULT_DEFORM, Matcher, batch_jobs, resolve_pairs, run_batch
+    from .match import DEFAULT_DEFORM, PARTIAL_RIGID, Matcher, batch_jobs, resolve_pairs, run_batch
     from .match import shard as take_shard
     from .train import select_device
 
@@ -402,7 +407,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     given = _given_options(click.get_current_context())
     if method == "zoomout":
         network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--coord-weight",
-                                    "--refine", "--deform", "--one-way", "--nearest") if o in given]
+                                    "--refine", "--deform", "--rigid", "--one-way", "--nearest") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
@@ -411,7 +416,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     dev = str(select_device(device))
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
                   refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
-                  coord_weight=coord_weight, deform=DEFAULT_DEFORM if deform else ())
+                  coord_weight=coord_weight, deform=DEFAULT_DEFORM if deform else (),
+                  partial_rigid=PARTIAL_RIGID if rigid else None)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")

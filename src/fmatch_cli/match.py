@@ -26,6 +26,7 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
+from .rigid import map_starts, register_part, vertex_spacing
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
@@ -38,6 +39,10 @@ DEFAULT_COORD_WEIGHT = 1.0  # canonical-pose coordinates in the searches (coordi
 DEFAULT_DEFORM = ((30, 128.0), (100, 256.0))
 PARTIAL_ANY_UP = False  # a partial A's frames: any principal axis up, or only the second (either way)
 PARTIAL_DEFORM = False  # the deformation refinement for a partial A too (docs/pose.md: too little gain)
+# a partial A rigidly registered onto B (rigid.py): trusted below this residual (B's vertex spacings),
+# then its maps searched again with its moved coordinates weighing PARTIAL_RIGID_WEIGHT
+PARTIAL_RIGID = 1.3
+PARTIAL_RIGID_WEIGHT = 256.0
 
 
 @dataclass
@@ -388,18 +393,22 @@ class Matcher:
                  refine: int = DEFAULT_REFINE, feature_weight: float = DEFAULT_FEATURE_WEIGHT, bijective: bool = True,
                  sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
                  coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP,
-                 deform=DEFAULT_DEFORM, partial_deform: bool = PARTIAL_DEFORM):
+                 deform=DEFAULT_DEFORM, partial_deform: bool = PARTIAL_DEFORM,
+                 partial_rigid: float | None = PARTIAL_RIGID, rigid_weight: float = PARTIAL_RIGID_WEIGHT):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
         of scope tta_scope [default: DEFAULT_TTA]. partial_any_up: a canonical-pose model tries
         every principal axis of a partial A as up (pose.best_pose), not only its second. deform:
         the deformation refinement's stages for full pairs of a canonical-pose model with the
         coordinate prior on, both shapes up to MAX_TARGETS vertices (network_p2p; () or None: off);
-        partial_deform: for a partial A too."""
+        partial_deform: for a partial A too. partial_rigid: a partial A is registered rigidly onto
+        B (rigid.py) and, where the fit's residual is below partial_rigid (B's vertex spacings),
+        matched again with its moved coordinates weighing rigid_weight; None or 0: off."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
         self.partial_any_up, self.deform = partial_any_up, tuple(tuple(st) for st in deform or ())
         self.partial_deform = partial_deform
+        self.partial_rigid, self.rigid_weight = partial_rigid, rigid_weight
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -475,6 +484,9 @@ class Matcher:
                 with torch.no_grad():
                     p2p_ab, C_ba, p2p_ba = network_p2p(F_a, F_b, ops_a, ops_b, mesh_b.faces, faces_a=mesh_a.faces,
                                                        **opts)
+                    if partial and self.partial_rigid:
+                        p2p_ab, C_ba = self._rigid_rematch(F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a,
+                                                           mesh_b, p2p_ab, C_ba, opts, info)
                     if both and p2p_ba is None:
                         p2p_ba = network_p2p(F_b, F_a, ops_b, ops_a, mesh_a.faces, **opts)[0]
                 p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
@@ -526,6 +538,32 @@ class Matcher:
                            map=t["map"] - t["network"], confidence=t["confidence"] - t["map"],
                            total=time.perf_counter() - t["start"])
         return res
+
+    def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
+        """(p2p_ab, C_ba) of a partial A: A registered rigidly onto B (rigid.register_part from
+        rigid.map_starts) in B's unit-area frame; where the residual is
+        below self.partial_rigid, the map searched again with A's moved coordinates (in the
+        frame ops_b.xyz is in) weighing self.rigid_weight. info["rigid"] says what happened."""
+        X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
+        fit = register_part(X_a, X_b, vertex_spacing(X_b),
+                            map_starts(X_a, X_b, p2p_ab.cpu().numpy(), shape_a.mass))
+        used = fit.residual < self.partial_rigid
+        info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
+        if not used:
+            return p2p_ab, C_ba
+        to_ops = np.linalg.lstsq(X_b, ops_b.xyz.cpu().double().numpy(), rcond=None)[0]  # B's pose frame, if any
+        moved = dataclasses.replace(ops_a, xyz=torch.as_tensor(fit.apply(X_a) @ to_ops, dtype=ops_a.xyz.dtype,
+                                                               device=ops_a.xyz.device))
+        again = dict(opts, coord_weight=self.rigid_weight, coord_shift=False, aligned=True, deform=[])
+        p2p_ab, C_ba, _ = network_p2p(F_a, F_b, moved, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **again)
+        return p2p_ab, C_ba
+
+
+def file_frame_of(shape_a, shape_b) -> np.ndarray:
+    """(n_a, 3) float64 A's vertices in B's unit-area frame: the files' coordinates, centred and
+    scaled as B's (spectral.normalise), so that A and B in one frame and units stay so."""
+    x = shape_a.vertices.astype(np.float64) / shape_a.scale + shape_a.centre
+    return (x - shape_b.centre) * shape_b.scale
 
 
 def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:

@@ -1,0 +1,205 @@
+"""Rigid registration of a part onto a full shape (trimmed ICP from several starts).
+
+A scan of an object, or a cut of a shape in the pose of its full model, lies on the full
+shape once moved rigidly into place; the network's map, vague on small parts, may still send
+it to the wrong end. Point-to-plane ICP (each point of A to the tangent plane at its
+nearest vertex of B, a proper rotation and a translation fitted to the nearest pairs) from a
+few starts finds that motion; its residual (the median distance from A's moved points to B's
+vertices, in B's vertex spacings) says whether A lies on B: near 0 for a part cut from B, about
+a spacing or more where the pose differs. Plain numpy / scipy; points as (n, 3) float64 rows, moved as X @ R.T + t.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class RigidFit:
+    R: np.ndarray        # (3, 3) proper rotation
+    t: np.ndarray        # (3,)
+    residual: float      # median nearest-vertex distance of the moved A, in B's vertex spacings
+    start: str           # which start it came from
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """(n, 3) the points X (n, 3) moved: X @ R.T + t."""
+        return X @ self.R.T + self.t
+
+
+def kabsch(X: np.ndarray, Y: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), t (3,)): the proper rotation and translation minimising
+    sum_i w_i |R x_i + t - y_i|^2 over the rows of X, Y (n, 3), weights w (n,) [default: 1]."""
+    w = np.ones(len(X)) if w is None else np.asarray(w, dtype=np.float64)
+    w = w / max(w.sum(), 1e-300)
+    cx, cy = w @ X, w @ Y
+    H = (X - cx).T @ (w[:, None] * (Y - cy))
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cy - R @ cx
+
+
+def normals_of(X: np.ndarray, tree: cKDTree | None = None, k: int = 10) -> np.ndarray:
+    """(n, 3) unit normals of the points X (n, 3) by local PCA over their k nearest points (the
+    least-variance axis; sign arbitrary, which point-to-plane distances ignore), for meshes and
+    point clouds alike."""
+    tree = cKDTree(X) if tree is None else tree
+    _, idx = tree.query(X, k=min(k, len(X)))
+    nb = X[idx] - X[idx].mean(1, keepdims=True)                # (n, k, 3)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))  # ascending
+    return vecs[:, :, 0]
+
+
+def _rotvecs(w: np.ndarray) -> np.ndarray:
+    """(S, 3, 3) the rotations by the vectors w (S, 3) (axis times angle, Rodrigues)."""
+    a = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(a, 1e-300)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    s, c = np.sin(a)[:, None, None], (1 - np.cos(a))[:, None, None]
+    return np.eye(3) + s * K + c * K @ K
+
+
+def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_b: np.ndarray | None = None,
+        iters: int = 50, keep: float = 0.9, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, t, distances): trimmed point-to-plane ICP of the points X_a (n_a, 3) onto the vertices
+    of B in tree_b (normals normals_b (n_b, 3), normals_of by default), from the motion (R (3, 3),
+    t (3,)), or from S motions at once (R (S, 3, 3), t (S, 3); then R, t and distances (S, n_a)
+    come back batched). Each iteration pairs every moved point with its nearest vertex of B,
+    keeps the share `keep` nearest, and takes the small motion that best brings them onto the
+    tangent planes there (point-to-point stalls half a vertex spacing away); it stops when every
+    motion's step is below tol (radians, and lengths relative to A's size). distances: from the
+    final moved points to their nearest vertices of B."""
+    one = np.ndim(R) == 2
+    R, t = (np.asarray(R, float)[None], np.asarray(t, float)[None]) if one else (np.asarray(R, float),
+                                                                                 np.asarray(t, float))
+    Y = tree_b.data
+    N = normals_of(Y, tree_b) if normals_b is None else normals_b
+    S, n = len(R), len(X_a)
+    size = float(np.linalg.norm(X_a - X_a.mean(0), axis=1).mean()) or 1.0
+    m = max(3, int(keep * n))
+    for _ in range(iters):
+        P = np.einsum("sij,nj->sni", R, X_a) + t[:, None]              # (S, n, 3)
+        dist, idx = tree_b.query(P.reshape(-1, 3))
+        dist, idx = dist.reshape(S, n), idx.reshape(S, n)
+        w = (dist <= np.partition(dist, m - 1, axis=1)[:, m - 1:m]).astype(float)  # (S, n) the kept pairs
+        q, nq = Y[idx], N[idx]
+        J = np.concatenate([np.cross(P, nq), nq], axis=2)               # (S, n, 6): d/d(omega, tau) of (p - q) . n
+        r = ((q - P) * nq).sum(2)
+        JtJ = np.einsum("sn,sni,snj->sij", w, J, J)
+        scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 6 + 1e-300
+        step = np.linalg.solve(JtJ + 1e-9 * scale * np.eye(6), np.einsum("sn,sni,sn->si", w, J, r)[..., None])[..., 0]
+        dR = _rotvecs(step[:, :3])                                      # damped: rank-deficient on a plane or a tube
+        R, t = dR @ R, np.einsum("sij,sj->si", dR, t) + step[:, 3:]
+        if np.linalg.norm(step[:, :3], axis=1).max() < tol and np.linalg.norm(step[:, 3:], axis=1).max() < tol * size:
+            break
+    dist, _ = tree_b.query((np.einsum("sij,nj->sni", R, X_a) + t[:, None]).reshape(-1, 3))
+    dist = dist.reshape(S, n)
+    return (R[0], t[0], dist[0]) if one else (R, t, dist)
+
+
+# ICP rounds of register_part: (points of A, iterations, starts kept for the next round)
+ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
+
+
+def register_part(X_a: np.ndarray, X_b: np.ndarray, spacing_b: float, starts: dict, rounds=ROUNDS) -> RigidFit:
+    """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3) (B's vertex
+    spacing spacing_b), from the starts {name: (R, t)}: in each round (points, iterations, kept)
+    ICP runs from every remaining start on that many of A's points (a fixed sample), and the
+    `kept` nearest go on; the residual is read on all of A's points."""
+    tree_b = cKDTree(X_b)
+    normals_b = normals_of(X_b, tree_b)
+    order = np.random.default_rng(0).permutation(len(X_a))
+    names = list(starts)
+    R = np.stack([np.asarray(starts[k][0], float) for k in names])
+    t = np.stack([np.asarray(starts[k][1], float) for k in names])
+    for points, iters, kept in rounds:  # all remaining starts in one batched ICP
+        R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters)
+        best = np.argsort(np.median(dist, axis=1), kind="stable")[:kept]
+        R, t, names = R[best], t[best], [names[i] for i in best]
+    dist, _ = tree_b.query(X_a @ R[0].T + t[0])
+    return RigidFit(R=R[0], t=t[0], residual=float(np.median(dist)) / max(spacing_b, 1e-300), start=names[0])
+
+
+def cube_rotations() -> np.ndarray:
+    """(24, 3, 3) the proper rotations that map the coordinate axes onto signed coordinate axes
+    (the cube's rotations)."""
+    out = []
+    for perm in ((0, 1, 2), (1, 2, 0), (2, 0, 1), (0, 2, 1), (2, 1, 0), (1, 0, 2)):
+        for signs in np.array(np.meshgrid([1, -1], [1, -1], [1, -1])).T.reshape(-1, 3):
+            R = np.zeros((3, 3))
+            R[np.arange(3), perm] = signs
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return np.stack(out)
+
+
+def uniform_rotations(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3, 3) proper rotations drawn uniformly (QR of Gaussian matrices, signs fixed), seeded."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+        q = q * np.sign(np.diag(r))
+        out.append(q if np.linalg.det(q) > 0 else -q)
+    return np.stack(out)
+
+
+def rotation_grid(extra: int = 72) -> np.ndarray:
+    """(24 + extra, 3, 3) ICP start rotations: the cube's 24 (cube_rotations) and `extra` drawn
+    uniformly with a fixed seed; the cube's alone leave motions up to about 60 degrees from the
+    nearest start, from where ICP on a part can settle elsewhere."""
+    return np.concatenate([cube_rotations(), uniform_rotations(extra)])
+
+
+def consensus_fit(X_a: np.ndarray, Y_a: np.ndarray, rng: np.random.Generator, trials: int = 400,
+                  inlier: float = 0.1, sample: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t): the motion most of the pairs (X_a[i], Y_a[i]) (n, 3) agree with (RANSAC): motions
+    through 3 random pairs, each scored by the pairs it brings within `inlier` times A's RMS
+    radius of their targets (on a sample of `sample` pairs), the best refitted on its agreeing
+    pairs. A map right on a part of A gives that part's motion, where one Kabsch fit of all
+    pairs is pulled off by the wrong ones."""
+    n = len(X_a)
+    idx = rng.choice(n, size=min(sample, n), replace=False)
+    Xs, Ys = X_a[idx], Y_a[idx]
+    tol = inlier * float(np.sqrt(((X_a - X_a.mean(0)) ** 2).sum(1).mean()))
+    best, best_count = None, -1
+    for _ in range(trials):
+        three = rng.choice(len(Xs), size=3, replace=False)
+        R, t = kabsch(Xs[three], Ys[three])
+        count = int((np.linalg.norm(Xs @ R.T + t - Ys, axis=1) < tol).sum())
+        if count > best_count:
+            best, best_count = (R, t), count
+    R, t = best
+    agree = np.linalg.norm(X_a @ R.T + t - Y_a, axis=1) < tol
+    return kabsch(X_a[agree], Y_a[agree]) if agree.sum() >= 3 else best
+
+
+def map_starts(X_a: np.ndarray, X_b: np.ndarray, p2p_ab: np.ndarray, mass_a: np.ndarray | None = None,
+               same_frame: bool = True, turns: bool = True, seed: int = 0) -> dict:
+    """ICP starts {name: (R, t)}: the motion that fits the map p2p_ab (A's points onto the points
+    of B it sends them to, weighted by mass_a), the motion most of the map agrees with
+    (consensus_fit), with same_frame no motion (the files' own frame, as a scan and its model
+    often share), and with turns each rotation of rotation_grid about A's centroid, put at
+    the centroid of the points the map sends A to and at B's ("turn{i}{m|b}": a map wrong
+    over most of A still tells roughly where it lies)."""
+    Y_a = X_b[p2p_ab]
+    starts = {"map": kabsch(X_a, Y_a, mass_a),
+              "consensus": consensus_fit(X_a, Y_a, np.random.default_rng(seed))}
+    if same_frame:
+        starts["frame"] = (np.eye(3), np.zeros(3))
+    if turns:
+        c_a = X_a.mean(0)
+        for i, R in enumerate(rotation_grid()):
+            for tag, c in (("m", Y_a.mean(0)), ("b", X_b.mean(0))):
+                starts[f"turn{i}{tag}"] = (R, c - R @ c_a)
+    return starts
+
+
+def vertex_spacing(X: np.ndarray) -> float:
+    """The mean distance from a point of X (n, 3) to its nearest other point (a mesh's or a
+    point cloud's sampling step)."""
+    return float(cKDTree(X).query(X, k=2)[0][:, 1].mean())
