@@ -362,7 +362,9 @@ class TestShippedModel(unittest.TestCase):
         """The upper half of the CC0 rest human, turned and moved at random, matched to the whole
         rest human (a part in its full shape's pose, in another frame): the rigid registration
         finds the motion (residual ~0 vertex spacings) and the map searched again with the moved
-        coordinates is nearly exact; without it the map is the partial model's alone."""
+        coordinates is nearly exact, and TTA is skipped; without it the map is the partial model's
+        alone. Measured
+        (x100): 0.11 with it, 30.8 without."""
         mesh = load_mesh(REST)
         v, f = mesh.vertices, mesh.faces
         up = int(np.argmax(np.ptp(v, axis=0)))
@@ -377,14 +379,16 @@ class TestShippedModel(unittest.TestCase):
             part = os.path.join(d, "upper.obj")
             trimesh.Trimesh(v[used] @ q.T + np.array([0.3, -0.2, 1.0]), pos[f[keep]], process=False).export(part)
             errs = {}
-            for rigid in (None, 0):
-                opts = {} if rigid is None else dict(partial_rigid=rigid)
-                res = Matcher(tta=0, cache_dir=os.path.join(d, "c"), **opts).match(part, REST)
+            for rigid in (None, 0):  # the defaults (adaptive TTA), then without the registration or TTA
+                opts = {} if rigid is None else dict(partial_rigid=rigid, tta=0)
+                res = Matcher(cache_dir=os.path.join(d, "c"), **opts).match(part, REST)
                 self.assertTrue(res.info["partial"])
                 errs[rigid] = geodesic_errors(v, f, res.p2p_ab, np.arange(len(used)), used).mean() * 100
                 if rigid is None:
                     self.assertTrue(res.info["rigid"]["used"])
                     self.assertLess(res.info["rigid"]["residual"], 0.05)
+                    # a part the registration placed keeps the trained weights' map: no TTA step
+                    self.assertEqual((res.info["tta_steps"], res.info["tta_stop"]), (0, "rigid"))
                 else:
                     self.assertNotIn("rigid", res.info)
         self.assertLess(errs[None], 0.5)

@@ -515,8 +515,9 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     elif not quiet:
         tta = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
                if res.info.get("tta_steps") else "")
+        placed = ", A placed on B rigidly" if res.info.get("rigid", {}).get("used") else ""
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
-                         f"{res.seconds['total']:.2f} s{tta}, confidence {res.info['confidence']:.2f})")
+                         f"{res.seconds['total']:.2f} s{tta}{placed}, confidence {res.info['confidence']:.2f})")
     if not quiet and res.info["confidence"] < LOW_CONFIDENCE:
         click.echo(low_confidence_warning(res.info), err=True)
 

@@ -493,18 +493,23 @@ class Matcher:
                 return p2p_ab, C_ba, p2p_ba, map_confidence(shape_a, shape_b, p2p_ab, p2p_ba)
 
             model, mapped, policy = models[name], None, self.tta_policy
-            if self.tta == "auto" and not partial and policy.confident is not None:
-                # the trained weights' map first: a confident one is kept, a doubtful one adapted
+            if self.tta == "auto" and (self.partial_rigid if partial else policy.confident is not None):
+                # the trained weights' map first: kept where it is confident (full shapes) or where
+                # the rigid registration placed A (a part); otherwise adapted
                 with torch.no_grad():
                     F_a, F_b = model.features(ops_a), model.features(ops_b)
                 t["network"] = time.perf_counter()
                 mapped = read_map(F_a, F_b)
-                info["tta_confidence_first"] = mapped[3]["confidence"]
-                tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="confident")
-                if mapped[3]["confidence"] < policy.confident:
+                if partial:
+                    keep, stop = info["rigid"]["used"], "rigid"
+                else:
+                    info["tta_confidence_first"] = mapped[3]["confidence"]
+                    keep, stop = mapped[3]["confidence"] >= policy.confident, "confident"
+                tta_info = dict(tta_steps=0, tta_scope=None, tta_stop=stop)
+                if not keep:
                     mapped = None
                     model, (F_a, F_b), tta_info = adaptive_tta(model, ops_a, ops_b, policy, self.sample,
-                                                               doubtful=True)
+                                                               partial_a=diag_a, doubtful=not partial)
             elif self.tta == "auto":
                 model, (F_a, F_b), tta_info = adaptive_tta(model, ops_a, ops_b, policy, self.sample,
                                                            partial_a=diag_a)
