@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from fmatch_cli.rigid import cube_rotations, icp, kabsch, map_starts, register_part
+from fmatch_cli.rigid import cube_rotations, icp, kabsch, map_starts, register_part, turn_starts
 
 from conftest import icosphere
 
@@ -66,15 +66,15 @@ def test_register_part_keeps_the_start_with_the_lower_residual():
     p2p = cKDTree(v).query(part)[1]
     p2p[::5] = 0  # every fifth point sent to one wrong vertex
     starts = map_starts(moved, v, p2p)
-    assert {"map", "consensus", "frame"} <= set(starts) and len(starts) == 3 + 2 * 96
-    fit = register_part(moved, v, spacing, map_starts(moved, v, p2p, turns=False))
+    assert set(starts) == {"map", "consensus", "frame"}
+    fit = register_part(moved, v, spacing, starts)
     assert fit.start in ("map", "consensus")
     assert fit.residual < 1e-3
     np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)
     # in B's frame already: both starts reach it, the residual in spacings is ~0
     fit = register_part(part, v, spacing, map_starts(part, v, p2p))
     assert fit.residual < 1e-3
-    assert set(map_starts(part, v, p2p, same_frame=False, turns=False)) == {"map", "consensus"}
+    assert set(map_starts(part, v, p2p, same_frame=False)) == {"map", "consensus"}
 
 
 def test_cube_rotations_and_a_part_found_from_a_useless_map():
@@ -90,7 +90,9 @@ def test_cube_rotations_and_a_part_found_from_a_useless_map():
     moved = part @ _rotation([1, -2, 0.5], 130).T + np.array([3.0, 1.0, -2.0])
     spacing = float(cKDTree(v).query(v, k=2)[0][:, 1].mean())
     useless = np.zeros(len(part), dtype=int)
-    fit = register_part(moved, v, spacing, map_starts(moved, v, useless))
+    turns = turn_starts(moved, v, useless)
+    assert len(turns) == 2 * 96
+    fit = register_part(moved, v, spacing, map_starts(moved, v, useless), more=turns)
     assert fit.start.startswith("turn")
     assert fit.residual < 1e-3
     np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)
@@ -101,3 +103,16 @@ def test_vertex_spacing_is_the_nearest_neighbour_step():
 
     g = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0), [0.0]), -1).reshape(-1, 3) * 0.3
     assert vertex_spacing(g) == pytest.approx(0.3)
+
+
+def test_further_starts_run_only_where_the_first_do_not_place_the_part():
+    """`more` is skipped when `starts` already give a residual below `enough`, and its better fit
+    wins otherwise."""
+    v, _ = _lumpy()
+    part = v[v[:, 0] > 0.6]
+    spacing = float(cKDTree(v).query(v, k=2)[0][:, 1].mean())
+    good = {"frame": (np.eye(3), np.zeros(3))}
+    bad = {"half": (_rotation([0, 1, 0], 180), np.zeros(3))}
+    assert register_part(part, v, spacing, good, more=bad, enough=0.5).start == "frame"
+    assert register_part(part, v, spacing, bad, more=good, enough=0.5).start == "frame"
+    assert register_part(part, v, spacing, bad, more=good, enough=1e9).start == "half"  # good enough: not run

@@ -26,7 +26,7 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
-from .rigid import map_starts, register_part, vertex_spacing
+from .rigid import map_starts, register_part, turn_starts, vertex_spacing
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
@@ -43,6 +43,7 @@ PARTIAL_DEFORM = False  # the deformation refinement for a partial A too (docs/p
 # then its maps searched again with its moved coordinates weighing PARTIAL_RIGID_WEIGHT
 PARTIAL_RIGID = 1.3
 PARTIAL_RIGID_WEIGHT = 256.0
+RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' frame, no rotations are tried
 
 
 @dataclass
@@ -550,8 +551,10 @@ class Matcher:
         below self.partial_rigid, the map searched again with A's moved coordinates (in the
         frame ops_b.xyz is in) weighing self.rigid_weight. info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
-        fit = register_part(X_a, X_b, vertex_spacing(X_b),
-                            map_starts(X_a, X_b, p2p_ab.cpu().numpy(), shape_a.mass))
+        p2p = p2p_ab.cpu().numpy()
+        # the turns only where the map's own starts and the files' frame leave A off B
+        fit = register_part(X_a, X_b, vertex_spacing(X_b), map_starts(X_a, X_b, p2p, shape_a.mass),
+                            more=turn_starts(X_a, X_b, p2p), enough=RIGID_ENOUGH)
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
         if not used:

@@ -90,9 +90,9 @@ def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_
         J = np.concatenate([np.cross(P, nq), nq], axis=2)               # (S, n, 6): d/d(omega, tau) of (p - q) . n
         r = ((q - P) * nq).sum(2)
         JtJ = np.einsum("sn,sni,snj->sij", w, J, J)
-        scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 6 + 1e-300
+        scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] / 6 + 1e-300  # damped: singular on a plane or a tube
         step = np.linalg.solve(JtJ + 1e-9 * scale * np.eye(6), np.einsum("sn,sni,sn->si", w, J, r)[..., None])[..., 0]
-        dR = _rotvecs(step[:, :3])                                      # damped: rank-deficient on a plane or a tube
+        dR = _rotvecs(step[:, :3])
         R, t = dR @ R, np.einsum("sij,sj->si", dR, t) + step[:, 3:]
         if np.linalg.norm(step[:, :3], axis=1).max() < tol and np.linalg.norm(step[:, 3:], axis=1).max() < tol * size:
             break
@@ -105,14 +105,24 @@ def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_
 ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
 
 
-def register_part(X_a: np.ndarray, X_b: np.ndarray, spacing_b: float, starts: dict, rounds=ROUNDS) -> RigidFit:
+def register_part(X_a: np.ndarray, X_b: np.ndarray, spacing_b: float, starts: dict, more: dict | None = None,
+                  enough: float | None = None, rounds=ROUNDS) -> RigidFit:
     """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3) (B's vertex
     spacing spacing_b), from the starts {name: (R, t)}: in each round (points, iterations, kept)
     ICP runs from every remaining start on that many of A's points (a fixed sample), and the
-    `kept` nearest go on; the residual is read on all of A's points."""
+    `kept` nearest go on; the residual is read on all of A's points. more: further starts, run
+    the same way unless the fit from `starts` already has a residual below `enough`."""
     tree_b = cKDTree(X_b)
     normals_b = normals_of(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))
+    fit = _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b)
+    if more and (enough is None or fit.residual >= enough):
+        other = _rounds(X_a, tree_b, normals_b, order, more, rounds, spacing_b)
+        fit = other if other.residual < fit.residual else fit
+    return fit
+
+
+def _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b) -> RigidFit:
     names = list(starts)
     R = np.stack([np.asarray(starts[k][0], float) for k in names])
     t = np.stack([np.asarray(starts[k][1], float) for k in names])
@@ -179,23 +189,27 @@ def consensus_fit(X_a: np.ndarray, Y_a: np.ndarray, rng: np.random.Generator, tr
 
 
 def map_starts(X_a: np.ndarray, X_b: np.ndarray, p2p_ab: np.ndarray, mass_a: np.ndarray | None = None,
-               same_frame: bool = True, turns: bool = True, seed: int = 0) -> dict:
+               same_frame: bool = True, seed: int = 0) -> dict:
     """ICP starts {name: (R, t)}: the motion that fits the map p2p_ab (A's points onto the points
     of B it sends them to, weighted by mass_a), the motion most of the map agrees with
-    (consensus_fit), with same_frame no motion (the files' own frame, as a scan and its model
-    often share), and with turns each rotation of rotation_grid about A's centroid, put at
-    the centroid of the points the map sends A to and at B's ("turn{i}{m|b}": a map wrong
-    over most of A still tells roughly where it lies)."""
+    (consensus_fit) and, with same_frame, no motion (the files' own frame, as a scan and its
+    model often share)."""
     Y_a = X_b[p2p_ab]
     starts = {"map": kabsch(X_a, Y_a, mass_a),
               "consensus": consensus_fit(X_a, Y_a, np.random.default_rng(seed))}
     if same_frame:
         starts["frame"] = (np.eye(3), np.zeros(3))
-    if turns:
-        c_a = X_a.mean(0)
-        for i, R in enumerate(rotation_grid()):
-            for tag, c in (("m", Y_a.mean(0)), ("b", X_b.mean(0))):
-                starts[f"turn{i}{tag}"] = (R, c - R @ c_a)
+    return starts
+
+
+def turn_starts(X_a: np.ndarray, X_b: np.ndarray, p2p_ab: np.ndarray) -> dict:
+    """ICP starts {"turn{i}{m|b}": (R, t)}: each rotation of rotation_grid about A's centroid, put
+    at the centroid of the points the map p2p_ab sends A to (m) and at B's (b): a map wrong over
+    most of A still tells roughly where it lies."""
+    c_a, starts = X_a.mean(0), {}
+    for i, R in enumerate(rotation_grid()):
+        for tag, c in (("m", X_b[p2p_ab].mean(0)), ("b", X_b.mean(0))):
+            starts[f"turn{i}{tag}"] = (R, c - R @ c_a)
     return starts
 
 
