@@ -353,9 +353,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
                    "again with the coordinates weighing more, in two stages (docs/pose.md).")
 @click.option("--rigid/--no-rigid", default=True, show_default=True,
               help="For a partial A: register A rigidly onto B (trimmed ICP from the map's fit, the motion "
-                   "most of the map agrees with, and the files' own frame); where A then lies on B (residual "
-                   "under 1.3 vertex spacings), match again with the moved coordinates weighing heavily "
-                   "(docs/partial.md).")
+                   "most of the map agrees with and the files' own frame, then 96 rotations where these do not "
+                   "place it); where A then lies on B (residual under 1.3 vertex spacings), match again with "
+                   "the moved coordinates weighing heavily, with no TTA (docs/partial.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
