@@ -113,6 +113,7 @@ def main():
     ap.add_argument("--sets", default="faust,smal")
     ap.add_argument("--pairs", type=int, default=6)
     ap.add_argument("--model", default="auto")
+    ap.add_argument("--method", choices=("network", "zoomout"), default="network")
     ap.add_argument("--tta", default="0")
     ap.add_argument("--refine", type=int, default=None, help="Matcher's refine [default: its default]")
     ap.add_argument("--label", default=None)
@@ -157,7 +158,11 @@ def main():
         opts["partial_rigid"] = args.rigid
     if args.rigid_weight is not None:
         opts["rigid_weight"] = args.rigid_weight
-    matcher = Matcher(model=args.model, tta=tta, **opts)
+    if args.method == "zoomout":
+        opts = {k: v for k, v in opts.items() if k == "partial_rigid"}
+        matcher = Matcher(method="zoomout", **opts)
+    else:
+        matcher = Matcher(model=args.model, tta=tta, **opts)
     results, rigid = {}, {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):
@@ -174,7 +179,7 @@ def main():
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "
                       f"{time.perf_counter() - t:.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
-    label = args.label or (f"model {args.model}, TTA {args.tta}"
+    label = args.label or ((f"model {args.model}, TTA {args.tta}" if args.method == "network" else "zoomout")
                            + ("" if args.min_area is None else f", min area {args.min_area:g}")
                            + ("" if args.any_up is None else f", any up {args.any_up}")
                            + ("" if args.deform is None else f", deform {args.deform}")

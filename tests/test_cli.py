@@ -37,7 +37,7 @@ def test_shared_options_only_where_the_command_uses_them():
 
 @pytest.mark.parametrize("option", [("--model", "smal"), ("--tta", "5"), ("--refine", "20"), ("--one-way",),
                                     ("--nearest",), ("--feature-weight", "2"), ("--coord-weight", "0"),
-                                    ("--no-deform",), ("--no-rigid",)])
+                                    ("--no-deform",)])
 def test_zoomout_refuses_the_network_options(option, tmp_path):
     code, _, err = run_cli("match", "a.off", "b.off", "-o", str(tmp_path / "m.txt"), "--method", "zoomout", *option)
     assert code == 2 and option[0].replace("--no-", "--") in err and "zoomout" in err

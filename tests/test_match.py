@@ -296,16 +296,33 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertTrue(os.path.exists(os.path.join(out, "s1__s2.txt")))
         self.assertFalse([f for f in os.listdir(out) if f.startswith(".tmp")])
 
+    def test_zoomout_places_a_part_in_the_files_frame(self):
+        """--method zoomout with a partial A: the half of the bumpy sphere above a plane, in the
+        files' frame, is placed on the whole by the rigid registration, and each vertex goes to
+        its nearest vertex (here the ground truth); with the registration off, the axiomatic map
+        alone is not exact."""
+        v, f, _ = bumpy_sphere()
+        keep = v[f].mean(1)[:, 2] > 0.0
+        used = np.unique(f[keep])
+        pos = np.full(len(v), -1)
+        pos[used] = np.arange(len(used))
+        full, part = os.path.join(self.tmp.name, "bumpy_full.obj"), os.path.join(self.tmp.name, "bumpy_half.obj")
+        trimesh.Trimesh(v, f, process=False).export(full)
+        trimesh.Trimesh(v[used], pos[f[keep]], process=False).export(part)
+        res = Matcher(method="zoomout", cache_dir=self.cache, k=30).match(part, full)
+        self.assertTrue(res.info["partial"] and res.info["rigid"]["used"])
+        np.testing.assert_array_equal(res.p2p_ab, used)
+        self.assertEqual(res.C_ba.shape, (30, 30))
+        off = Matcher(method="zoomout", cache_dir=self.cache, k=30, partial_rigid=None).match(part, full)
+        self.assertNotIn("rigid", off.info)
+        self.assertLess((off.p2p_ab == used).mean(), 1.0)
+
     def test_zoomout_baseline_needs_no_model(self):
         """An asymmetric bumpy sphere matched to a re-ordered copy of itself: near the true map."""
         import trimesh
 
-        base = trimesh.creation.icosphere(subdivisions=3)
-        rng = np.random.default_rng(0)
-        centres = rng.normal(size=(3, 3))
-        centres /= np.linalg.norm(centres, axis=1, keepdims=True)
-        v = base.vertices * (1 + sum(h * np.exp(-((base.vertices - c) ** 2).sum(1) / 0.15)
-                                     for h, c in zip((0.5, 0.3, 0.2), centres)))[:, None]
+        v, faces, rng = bumpy_sphere()
+        base = trimesh.Trimesh(v, faces, process=False)
         perm = rng.permutation(len(v))
         a = os.path.join(self.tmp.name, "bumpy.obj")
         b = os.path.join(self.tmp.name, "bumpy_perm.obj")
@@ -363,21 +380,11 @@ class TestShippedModel(unittest.TestCase):
         rest human (a part in its full shape's pose, in another frame): the rigid registration
         finds the motion (residual ~0 vertex spacings) and the map searched again with the moved
         coordinates is nearly exact, and TTA is skipped; without it the map is the partial model's
-        alone. Measured
-        (x100): 0.11 with it, 30.8 without."""
+        alone. Measured (x100): 0.11 with it, 30.8 without."""
         mesh = load_mesh(REST)
         v, f = mesh.vertices, mesh.faces
-        up = int(np.argmax(np.ptp(v, axis=0)))
-        keep = v[f].mean(1)[:, up] > np.median(v[:, up])
-        used = np.unique(f[keep])
-        pos = np.full(len(v), -1)
-        pos[used] = np.arange(len(used))
-        q, r = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))
-        q = q * np.sign(np.diag(r))
-        q = q if np.linalg.det(q) > 0 else -q
         with tempfile.TemporaryDirectory() as d:
-            part = os.path.join(d, "upper.obj")
-            trimesh.Trimesh(v[used] @ q.T + np.array([0.3, -0.2, 1.0]), pos[f[keep]], process=False).export(part)
+            part, used = turned_upper_half(REST, os.path.join(d, "upper.obj"))
             errs = {}
             for rigid in (None, 0):  # the defaults (adaptive TTA), then without the registration or TTA
                 opts = {} if rigid is None else dict(partial_rigid=rigid, tta=0)
@@ -439,6 +446,35 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(err(zoomout), err(plain) + 0.5)
         self.assertLess(err(subset), err(refined) + 0.5)
         self.assertLess(err(subset_ba), err(refined_ba) + 0.5)
+
+
+def bumpy_sphere():
+    """(vertices, faces, rng): an icosphere with three bumps, without symmetries."""
+    base = trimesh.creation.icosphere(subdivisions=3)
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(3, 3))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    v = base.vertices * (1 + sum(h * np.exp(-((base.vertices - c) ** 2).sum(1) / 0.15)
+                                 for h, c in zip((0.5, 0.3, 0.2), centres)))[:, None]
+    return v, base.faces, rng
+
+
+def turned_upper_half(path, out):
+    """(out, used): the faces of the mesh at `path` above the median height along its longest
+    axis, turned and moved at random, written to `out`; used (n_part,) are the mesh's vertices
+    the part keeps, in the part's vertex order (its ground truth on the whole mesh)."""
+    mesh = load_mesh(path)
+    v, f = mesh.vertices, mesh.faces
+    up = int(np.argmax(np.ptp(v, axis=0)))
+    keep = v[f].mean(1)[:, up] > np.median(v[:, up])
+    used = np.unique(f[keep])
+    pos = np.full(len(v), -1)
+    pos[used] = np.arange(len(used))
+    q, r = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    q = q if np.linalg.det(q) > 0 else -q
+    trimesh.Trimesh(v[used] @ q.T + np.array([0.3, -0.2, 1.0]), pos[f[keep]], process=False).export(out)
+    return out, used
 
 
 class TestBatchInternalError(unittest.TestCase):

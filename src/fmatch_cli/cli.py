@@ -355,7 +355,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="For a partial A: register A rigidly onto B (trimmed ICP from the map's fit, the motion "
                    "most of the map agrees with and the files' own frame, then 96 rotations where these do not "
                    "place it); where A then lies on B (residual under 1.3 vertex spacings), match again with "
-                   "the moved coordinates weighing heavily, with no TTA (docs/partial.md).")
+                   "the moved coordinates weighing heavily, with no TTA; with --method zoomout each vertex of "
+                   "A goes to its nearest vertex of B (docs/partial.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
@@ -407,7 +408,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     given = _given_options(click.get_current_context())
     if method == "zoomout":
         network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--coord-weight",
-                                    "--refine", "--deform", "--rigid", "--one-way", "--nearest") if o in given]
+                                    "--refine", "--deform", "--one-way", "--nearest") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]

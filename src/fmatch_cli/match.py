@@ -454,6 +454,12 @@ class Matcher:
             p2p_ab, p2p_ba, C_ba, solved = axiomatic.match_shapes(shape_a, shape_b, transport=not partial)
             p2p_ab, p2p_ba, C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
             info.update(solved)
+            placed = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
+            if placed is not None:  # A placed on B: each vertex to its nearest vertex of B
+                from scipy.spatial import cKDTree
+                p2p_ab = torch.as_tensor(cKDTree(shape_b.vertices).query(placed)[1], dtype=torch.int64)
+                k_a, k_b = C_ba.shape
+                C_ba = torch.as_tensor(shape_a.evecs_trans[:k_a]) @ torch.as_tensor(shape_b.evecs[:, :k_b])[p2p_ab]
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
@@ -545,22 +551,28 @@ class Matcher:
                            total=time.perf_counter() - t["start"])
         return res
 
-    def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
-        """(p2p_ab, C_ba) of a partial A: A registered rigidly onto B (rigid.register_part from
-        rigid.map_starts) in B's unit-area frame; where the residual is
-        below self.partial_rigid, the map searched again with A's moved coordinates (in the
-        frame ops_b.xyz is in) weighing self.rigid_weight. info["rigid"] says what happened."""
+    def _placed(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
+        """(n_a, 3) float64 A's vertices (cleaned) placed on B in B's unit-area frame by the rigid
+        registration (rigid.register_part from the map p2p_ab's starts, the rotations only where
+        these leave A off B), or None where its residual is not below self.partial_rigid.
+        info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
-        p2p = p2p_ab.cpu().numpy()
-        # the turns only where the map's own starts and the files' frame leave A off B
-        fit = register_part(X_a, X_b, vertex_spacing(X_b), map_starts(X_a, X_b, p2p, shape_a.mass),
-                            more=turn_starts(X_a, X_b, p2p), enough=RIGID_ENOUGH)
+        fit = register_part(X_a, X_b, vertex_spacing(X_b), map_starts(X_a, X_b, p2p_ab, shape_a.mass),
+                            more=turn_starts(X_a, X_b, p2p_ab), enough=RIGID_ENOUGH)
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
-        if not used:
+        return fit.apply(X_a) if used else None
+
+    def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
+        """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (_placed), the
+        map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
+        self.rigid_weight; else the map as it is."""
+        placed = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
+        if placed is None:
             return p2p_ab, C_ba
-        to_ops = np.linalg.lstsq(X_b, ops_b.xyz.cpu().double().numpy(), rcond=None)[0]  # B's pose frame, if any
-        moved = dataclasses.replace(ops_a, xyz=torch.as_tensor(fit.apply(X_a) @ to_ops, dtype=ops_a.xyz.dtype,
+        to_ops = np.linalg.lstsq(shape_b.vertices.astype(np.float64), ops_b.xyz.cpu().double().numpy(),
+                                 rcond=None)[0]  # B's pose frame, if any
+        moved = dataclasses.replace(ops_a, xyz=torch.as_tensor(placed @ to_ops, dtype=ops_a.xyz.dtype,
                                                                device=ops_a.xyz.device))
         again = dict(opts, coord_weight=self.rigid_weight, coord_shift=False, aligned=True, deform=[])
         p2p_ab, C_ba, _ = network_p2p(F_a, F_b, moved, ops_b, mesh_b.faces, faces_a=mesh_a.faces, **again)
