@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from . import axiomatic, confidence
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
@@ -456,10 +457,10 @@ class Matcher:
             info.update(solved)
             placed = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
             if placed is not None:  # A placed on B: each vertex to its nearest vertex of B
-                from scipy.spatial import cKDTree
                 p2p_ab = torch.as_tensor(cKDTree(shape_b.vertices).query(placed)[1], dtype=torch.int64)
                 k_a, k_b = C_ba.shape
-                C_ba = torch.as_tensor(shape_a.evecs_trans[:k_a]) @ torch.as_tensor(shape_b.evecs[:, :k_b])[p2p_ab]
+                C_ba = p2p_to_fmap(p2p_ab, torch.as_tensor(shape_a.evecs_trans[:k_a]),
+                                   torch.as_tensor(shape_b.evecs[:, :k_b]))
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
