@@ -31,6 +31,7 @@ from fmatch_cli.io_maps import read_vertex_list  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.partial_shapes import partial_shape  # noqa: E402
+from fmatch_cli.rigid import random_rotation  # noqa: E402
 
 SEED = 12345  # not the training pool's stream: other cuts than the ones trained on
 
@@ -40,13 +41,6 @@ def training_names(data, ds):
         return [f"tr_reg_{i:03d}" for i in range(80)]
     with open(os.path.join(data, "SMAL_r", "train.txt")) as fh:
         return [ln.strip() for ln in fh if ln.strip()]
-
-
-def random_rotation(rng):
-    """(3, 3) a proper rotation drawn uniformly (QR of a Gaussian matrix, signs fixed)."""
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
 
 
 def partial_pairs(data, ds, n_pairs, work, min_area=None, target="other", rotate=False):

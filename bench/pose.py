@@ -34,12 +34,7 @@ from fmatch_cli.match import Matcher, coord_weight_for, network_p2p  # noqa: E40
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.model_choice import pair_poses  # noqa: E402
 from fmatch_cli.pose import posed, training_frame  # noqa: E402
-
-
-def random_rotation(rng):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
+from fmatch_cli.rigid import random_rotation  # noqa: E402
 
 
 def error(p2p_ab, a, b, ga, gb):

@@ -8,16 +8,11 @@ import torch
 from fmatch_cli.evaluate import geodesic_errors
 from fmatch_cli.match import Matcher
 from fmatch_cli.mesh import load_mesh
+from fmatch_cli.rigid import random_rotation
 
 from conftest import EXAMPLES, write_mesh
 
 torch.set_num_threads(1)
-
-
-def random_rotation(rng):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
 
 
 def test_error_does_not_depend_on_orientation(tmp_path):

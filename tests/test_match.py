@@ -15,6 +15,7 @@ from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
+from fmatch_cli.rigid import random_rotation  # noqa: E402
 from fmatch_cli.train import Trainer  # noqa: E402
 
 from test_train import small_cfg, write_spheres  # noqa: E402
@@ -470,9 +471,7 @@ def turned_upper_half(path, out):
     used = np.unique(f[keep])
     pos = np.full(len(v), -1)
     pos[used] = np.arange(len(used))
-    q, r = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    q = q if np.linalg.det(q) > 0 else -q
+    q = random_rotation(np.random.default_rng(3))
     trimesh.Trimesh(v[used] @ q.T + np.array([0.3, -0.2, 1.0]), pos[f[keep]], process=False).export(out)
     return out, used
 

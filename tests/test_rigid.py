@@ -61,18 +61,18 @@ def test_register_part_keeps_the_start_with_the_lower_residual():
     part = v[v[:, 0] > 0.6]
     R0 = _rotation([0, 1, 0], 180)  # the part in a frame half a turn from the shape's
     moved = part @ R0.T
-    spacing = float(cKDTree(v).query(v, k=2)[0][:, 1].mean())
     # the files' own frame (identity) is wrong; a map that sends most points right is not
     p2p = cKDTree(v).query(part)[1]
     p2p[::5] = 0  # every fifth point sent to one wrong vertex
     starts = map_starts(moved, v, p2p)
     assert set(starts) == {"map", "consensus", "frame"}
-    fit = register_part(moved, v, spacing, starts)
+    fit = register_part(moved, v, starts)
     assert fit.start in ("map", "consensus")
     assert fit.residual < 1e-3
     np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)
+    np.testing.assert_array_equal(fit.nearest, np.flatnonzero(v[:, 0] > 0.6))  # each point on its own vertex
     # in B's frame already: both starts reach it, the residual in spacings is ~0
-    fit = register_part(part, v, spacing, map_starts(part, v, p2p))
+    fit = register_part(part, v, map_starts(part, v, p2p))
     assert fit.residual < 1e-3
     assert set(map_starts(part, v, p2p, same_frame=False)) == {"map", "consensus"}
 
@@ -88,11 +88,10 @@ def test_cube_rotations_and_a_part_found_from_a_useless_map():
     v, _ = _lumpy()
     part = v[v[:, 0] > 0.6]
     moved = part @ _rotation([1, -2, 0.5], 130).T + np.array([3.0, 1.0, -2.0])
-    spacing = float(cKDTree(v).query(v, k=2)[0][:, 1].mean())
     useless = np.zeros(len(part), dtype=int)
     turns = turn_starts(moved, v, useless)
     assert len(turns) == 2 * 96
-    fit = register_part(moved, v, spacing, map_starts(moved, v, useless), more=turns)
+    fit = register_part(moved, v, map_starts(moved, v, useless), more=turns)
     assert fit.start.startswith("turn")
     assert fit.residual < 1e-3
     np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)
@@ -110,9 +109,8 @@ def test_further_starts_run_only_where_the_first_do_not_place_the_part():
     wins otherwise."""
     v, _ = _lumpy()
     part = v[v[:, 0] > 0.6]
-    spacing = float(cKDTree(v).query(v, k=2)[0][:, 1].mean())
     good = {"frame": (np.eye(3), np.zeros(3))}
     bad = {"half": (_rotation([0, 1, 0], 180), np.zeros(3))}
-    assert register_part(part, v, spacing, good, more=bad, enough=0.5).start == "frame"
-    assert register_part(part, v, spacing, bad, more=good, enough=0.5).start == "frame"
-    assert register_part(part, v, spacing, bad, more=good, enough=1e9).start == "half"  # good enough: not run
+    assert register_part(part, v, good, more=bad, enough=0.5).start == "frame"
+    assert register_part(part, v, bad, more=good, enough=0.5).start == "frame"
+    assert register_part(part, v, bad, more=good, enough=1e9).start == "half"  # good enough: not run

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from . import axiomatic, confidence
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
@@ -27,7 +26,7 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
-from .rigid import map_starts, register_part, turn_starts, vertex_spacing
+from .rigid import map_starts, register_part, turn_starts
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
@@ -455,9 +454,9 @@ class Matcher:
             p2p_ab, p2p_ba, C_ba, solved = axiomatic.match_shapes(shape_a, shape_b, transport=not partial)
             p2p_ab, p2p_ba, C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
             info.update(solved)
-            placed = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
-            if placed is not None:  # A placed on B: each vertex to its nearest vertex of B
-                p2p_ab = torch.as_tensor(cKDTree(shape_b.vertices).query(placed)[1], dtype=torch.int64)
+            fit = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
+            if fit is not None:  # A placed on B: each vertex to its nearest vertex of B
+                p2p_ab = torch.as_tensor(fit.nearest, dtype=torch.int64)
                 k_a, k_b = C_ba.shape
                 C_ba = p2p_to_fmap(p2p_ab, torch.as_tensor(shape_a.evecs_trans[:k_a]),
                                    torch.as_tensor(shape_b.evecs[:, :k_b]))
@@ -553,24 +552,25 @@ class Matcher:
         return res
 
     def _placed(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
-        """(n_a, 3) float64 A's vertices (cleaned) placed on B in B's unit-area frame by the rigid
-        registration (rigid.register_part from the map p2p_ab's starts, the rotations only where
-        these leave A off B), or None where its residual is not below self.partial_rigid.
+        """The rigid.RigidFit that places A (cleaned vertices, in B's unit-area frame,
+        file_frame_of) on B (rigid.register_part from the map p2p_ab's starts, the rotations only
+        where these leave A off B), or None where its residual is not below self.partial_rigid.
         info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
-        fit = register_part(X_a, X_b, vertex_spacing(X_b), map_starts(X_a, X_b, p2p_ab, shape_a.mass),
+        fit = register_part(X_a, X_b, map_starts(X_a, X_b, p2p_ab, shape_a.mass),
                             more=turn_starts(X_a, X_b, p2p_ab), enough=RIGID_ENOUGH)
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
-        return fit.apply(X_a) if used else None
+        return fit if used else None
 
     def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
         """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (_placed), the
         map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
         self.rigid_weight; else the map as it is."""
-        placed = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
-        if placed is None:
+        fit = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
+        if fit is None:
             return p2p_ab, C_ba
+        placed = fit.apply(file_frame_of(shape_a, shape_b))
         to_ops = np.linalg.lstsq(shape_b.vertices.astype(np.float64), ops_b.xyz.cpu().double().numpy(),
                                  rcond=None)[0]  # B's pose frame, if any
         moved = dataclasses.replace(ops_a, xyz=torch.as_tensor(placed @ to_ops, dtype=ops_a.xyz.dtype,

@@ -22,6 +22,7 @@ class RigidFit:
     t: np.ndarray        # (3,)
     residual: float      # median nearest-vertex distance of the moved A, in B's vertex spacings
     start: str           # which start it came from
+    nearest: np.ndarray  # (n_a,) the vertex of B nearest each moved point of A
 
     def apply(self, X: np.ndarray) -> np.ndarray:
         """(n, 3) the points X (n, 3) moved: X @ R.T + t."""
@@ -105,15 +106,15 @@ def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_
 ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
 
 
-def register_part(X_a: np.ndarray, X_b: np.ndarray, spacing_b: float, starts: dict, more: dict | None = None,
+def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: dict | None = None,
                   enough: float | None = None, rounds=ROUNDS) -> RigidFit:
-    """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3) (B's vertex
-    spacing spacing_b), from the starts {name: (R, t)}: in each round (points, iterations, kept)
+    """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3), from the
+    starts {name: (R, t)}: in each round (points, iterations, kept)
     ICP runs from every remaining start on that many of A's points (a fixed sample), and the
     `kept` nearest go on; the residual is read on all of A's points. more: further starts, run
     the same way unless the fit from `starts` already has a residual below `enough`."""
     tree_b = cKDTree(X_b)
-    normals_b = normals_of(X_b, tree_b)
+    normals_b, spacing_b = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))
     fit = _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b)
     if more and (enough is None or fit.residual >= enough):
@@ -130,8 +131,9 @@ def _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b) -> RigidFi
         R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters)
         best = np.argsort(np.median(dist, axis=1), kind="stable")[:kept]
         R, t, names = R[best], t[best], [names[i] for i in best]
-    dist, _ = tree_b.query(X_a @ R[0].T + t[0])
-    return RigidFit(R=R[0], t=t[0], residual=float(np.median(dist)) / max(spacing_b, 1e-300), start=names[0])
+    dist, idx = tree_b.query(X_a @ R[0].T + t[0])
+    return RigidFit(R=R[0], t=t[0], residual=float(np.median(dist)) / max(spacing_b, 1e-300), start=names[0],
+                    nearest=idx)
 
 
 def cube_rotations() -> np.ndarray:
@@ -147,15 +149,17 @@ def cube_rotations() -> np.ndarray:
     return np.stack(out)
 
 
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) a proper rotation drawn uniformly from rng (QR of a Gaussian matrix, signs fixed)."""
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
 def uniform_rotations(n: int, seed: int = 0) -> np.ndarray:
-    """(n, 3, 3) proper rotations drawn uniformly (QR of Gaussian matrices, signs fixed), seeded."""
+    """(n, 3, 3) proper rotations drawn uniformly (random_rotation), seeded."""
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-        q = q * np.sign(np.diag(r))
-        out.append(q if np.linalg.det(q) > 0 else -q)
-    return np.stack(out)
+    return np.stack([random_rotation(rng) for _ in range(n)])
 
 
 def rotation_grid(extra: int = 72) -> np.ndarray:
@@ -213,7 +217,8 @@ def turn_starts(X_a: np.ndarray, X_b: np.ndarray, p2p_ab: np.ndarray) -> dict:
     return starts
 
 
-def vertex_spacing(X: np.ndarray) -> float:
+def vertex_spacing(X: np.ndarray, tree: cKDTree | None = None) -> float:
     """The mean distance from a point of X (n, 3) to its nearest other point (a mesh's or a
-    point cloud's sampling step)."""
-    return float(cKDTree(X).query(X, k=2)[0][:, 1].mean())
+    point cloud's sampling step); tree: a cKDTree of X, if one is built already."""
+    tree = cKDTree(X) if tree is None else tree
+    return float(tree.query(X, k=2)[0][:, 1].mean())
