@@ -126,6 +126,9 @@ def main():
     ap.add_argument("--rigid", type=float, default=None,
                     help="Matcher's partial_rigid: the rigid registration's trust threshold, 0 off [default: its default]")
     ap.add_argument("--rigid-weight", type=float, default=None, help="Matcher's rigid_weight [default: its default]")
+    ap.add_argument("--anchored", choices=("0", "1"), default=None,
+                    help="Matcher's partial_anchored: the anchored map of a part the registration does not place "
+                         "[default: its default]")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
                     help="print the mean error per trust threshold of the rigid registration, replayed on the "
                          "--rigid 1e9 and --rigid 0 rows of partial_val.json (replay_rigid); nothing is matched")
@@ -152,8 +155,10 @@ def main():
         opts["partial_rigid"] = args.rigid
     if args.rigid_weight is not None:
         opts["rigid_weight"] = args.rigid_weight
+    if args.anchored is not None:
+        opts["partial_anchored"] = args.anchored == "1"
     if args.method == "zoomout":
-        opts = {k: v for k, v in opts.items() if k == "partial_rigid"}
+        opts = {k: v for k, v in opts.items() if k in ("partial_rigid", "partial_anchored")}
         matcher = Matcher(method="zoomout", **opts)
     else:
         matcher = Matcher(model=args.model, tta=tta, **opts)
@@ -168,9 +173,11 @@ def main():
                 err = 100 * float(geodesic_errors(mb.vertices[mb.to_cleaned], mb.kept[mb.faces], res.p2p_ab,
                                                   gt_a, gt_b).mean())
                 results.setdefault(f"{ds} {kind}", []).append(err)
-                rigid.setdefault(f"{ds} {kind}", []).append(res.info.get("rigid"))
+                rigid.setdefault(f"{ds} {kind}", []).append(dict(res.info.get("rigid") or {},
+                                                                 anchored=res.info.get("anchored")))
                 print(f"  {ds} {kind} {os.path.basename(a)} -> {os.path.basename(b)}: {err:.2f} "
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "
+                      f"anchored {res.info.get('anchored')}, "
                       f"{time.perf_counter() - t:.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
     label = args.label or ((f"model {args.model}, TTA {args.tta}" if args.method == "network" else "zoomout")
@@ -180,7 +187,8 @@ def main():
                            + ("" if args.target == "other" else f", target {args.target}")
                            + (", rotated" if args.rotate else "")
                            + ("" if args.rigid is None else f", rigid {args.rigid:g}")
-                           + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}"))
+                           + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}")
+                           + ("" if args.anchored is None else f", anchored {args.anchored}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}

@@ -402,6 +402,36 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(errs[None], 0.5)
         self.assertLess(errs[None], errs[0])
 
+    def test_a_part_in_another_pose_is_matched_by_its_anchored_piece(self):
+        """A bumpy plate folded along a line, cut short, turned and moved, matched to the flat
+        plate (a part in another pose: no one rigid motion places it, residual ~2 vertex
+        spacings): the anchored map of its larger placed side replaces the network's map and
+        TTA is skipped; without it the map is the network's. Measured: 0.004 against 0.19."""
+        v_b, f = bumpy_plate()
+        keep_f = v_b[f].mean(1)[:, 0] < 3.5  # cut short
+        used = np.unique(f[keep_f])
+        pos = np.full(len(v_b), -1)
+        pos[used] = np.arange(len(used))
+        q = random_rotation(np.random.default_rng(5))
+        with tempfile.TemporaryDirectory() as d:
+            a, b = os.path.join(d, "folded.obj"), os.path.join(d, "plate.obj")
+            trimesh.Trimesh(folded(v_b)[used] @ q.T + [1.0, 0.5, -2.0], pos[f[keep_f]], process=False).export(a)
+            trimesh.Trimesh(v_b, f, process=False).export(b)
+            errs = {}
+            for anchored in (True, False):
+                res = Matcher(cache_dir=os.path.join(d, "c"), partial_anchored=anchored,
+                              tta="auto" if anchored else 0).match(a, b)
+                self.assertTrue(res.info["partial"])
+                self.assertFalse(res.info["rigid"]["used"])
+                errs[anchored] = np.linalg.norm(v_b[res.p2p_ab] - v_b[used], axis=1).mean()
+                if anchored:
+                    self.assertTrue(res.info["anchored"]["used"])
+                    self.assertEqual((res.info["tta_steps"], res.info["tta_stop"]), (0, "anchored"))
+                else:
+                    self.assertNotIn("anchored", res.info)
+        self.assertLess(errs[True], 0.03)  # the plate's vertex spacing is about 0.07
+        self.assertLess(errs[True], 0.25 * errs[False])
+
     def test_refinement_and_the_large_mesh_path(self):
         """The refinement (ZoomOut with the features joined to the spectral embedding) improves a
         good feature map, refining both directions together improves on one way, ending with the
@@ -458,6 +488,28 @@ def bumpy_sphere():
     v = base.vertices * (1 + sum(h * np.exp(-((base.vertices - c) ** 2).sum(1) / 0.15)
                                  for h, c in zip((0.5, 0.3, 0.2), centres)))[:, None]
     return v, base.faces, rng
+
+
+def bumpy_plate(nx=57, ny=19, length=4.0, width=1.3):
+    """(vertices, faces): a 4 x 1.3 grid in the plane z = 0 with two bumps (no symmetry)."""
+    x, y = np.meshgrid(np.linspace(0, length, nx), np.linspace(0, width, ny), indexing="ij")
+    z = 0.3 * np.exp(-((x - 0.8) ** 2 + (y - 0.4) ** 2) / 0.06) + 0.25 * np.exp(-((x - 3.1) ** 2 + (y - 0.9) ** 2) / 0.06)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    a = i * ny + j
+    b, c = a + 1, a + ny
+    faces = np.concatenate([np.stack([a, c, c + 1], -1).reshape(-1, 3), np.stack([a, c + 1, b], -1).reshape(-1, 3)])
+    return np.stack([x, y, z], -1).reshape(-1, 3), faces
+
+
+def folded(v, at=2.0, degrees=60.0):
+    """v with every point beyond x = at turned about the line x = at, z = 0 (a fold: an isometry
+    on either side of it)."""
+    t = np.radians(degrees)
+    R = np.array([[np.cos(t), 0, -np.sin(t)], [0, 1, 0], [np.sin(t), 0, np.cos(t)]])
+    out = v.copy()
+    far = v[:, 0] > at
+    out[far] = (v[far] - [at, 0, 0]) @ R.T + [at, 0, 0]
+    return out
 
 
 def turned_upper_half(path, out):

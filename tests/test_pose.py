@@ -173,12 +173,17 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     assert "a_up" not in part.info["pose"]
     assert part.info["deform"] == []  # full pairs only
     assert set(part.info["rigid"]) == {"residual", "start", "used"}  # the rigid registration of a part
-    for flag in ("--rigid", "--no-rigid"):
+    for flags in (["--rigid"], ["--no-rigid"], ["--rigid", "--no-anchored"]):
         code, out, err = run_cli("match", a, b, "-o", str(tmp_path / "m.txt"), "--model", path, "--tta", "0",
                                  "--refine", "0", "--cache-dir", str(tmp_path / "cache"), "--json", "-q",
-                                 "--partial", flag)
+                                 "--partial", *flags)
         assert code == 0, err
-        assert ("rigid" in json.loads(out)) == (flag == "--rigid")
+        got = json.loads(out)
+        assert ("rigid" in got) == (flags[0] == "--rigid")
+        # a part the rigid fit does not place gets the anchored map's report, unless --no-anchored
+        assert ("anchored" in got) == (flags == ["--rigid"] and not got["rigid"]["used"])
+        if "anchored" in got:
+            assert {"piece", "anchors", "distortion", "distortion_before", "orientation", "used"} == set(got["anchored"])
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():

@@ -357,6 +357,11 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
                    "place it); where A then lies on B (residual under 1.3 vertex spacings), match again with "
                    "the moved coordinates weighing heavily, with no TTA; with --method zoomout each vertex of "
                    "A goes to its nearest vertex of B (docs/partial.md).")
+@click.option("--anchored/--no-anchored", default=True, show_default=True,
+              help="For a partial A that --rigid does not place (a part in another pose): place its largest "
+                   "piece on B (the ICP trimmed to half of A) and match the rest by geodesic distances to "
+                   "anchors on that piece; kept where that map distorts distances less than half as much as "
+                   "the network's and does not turn A over, with no TTA (docs/partial.md).")
 @click.option("--one-way", is_flag=True,
               help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
                    "except for a partial A or a shape over 20000 vertices).")
@@ -386,7 +391,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
 @common_options()
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, rigid, one_way, nearest, both, both_old, fmap, partial,
+def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, rigid, anchored,
+          one_way, nearest, both, both_old, fmap, partial,
           as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
@@ -418,7 +424,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
                   refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
                   coord_weight=coord_weight, deform=DEFAULT_DEFORM if deform else (),
-                  partial_rigid=PARTIAL_RIGID if rigid else None)
+                  partial_rigid=PARTIAL_RIGID if rigid else None, partial_anchored=anchored)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
@@ -516,7 +522,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     elif not quiet:
         tta = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
                if res.info.get("tta_steps") else "")
-        placed = ", A placed on B rigidly" if res.info.get("rigid", {}).get("used") else ""
+        placed = ", A placed on B rigidly" if res.info.get("rigid", {}).get("used") else \
+            ", A's largest piece placed on B" if res.info.get("anchored", {}).get("used") else ""
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
                          f"{res.seconds['total']:.2f} s{tta}{placed}, confidence {res.info['confidence']:.2f})")
     if not quiet and res.info["confidence"] < LOW_CONFIDENCE:

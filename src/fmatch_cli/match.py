@@ -26,6 +26,7 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
+from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion
 from .rigid import map_starts, register_part, turn_starts
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
@@ -44,6 +45,15 @@ PARTIAL_DEFORM = False  # the deformation refinement for a partial A too (docs/p
 PARTIAL_RIGID = 1.3
 PARTIAL_RIGID_WEIGHT = 256.0
 RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' frame, no rotations are tried
+# where it does not place A: its largest piece placed (fit trimmed to ANCHORED_KEEP of A, scored by the
+# ANCHORED_SHARE quantile) and the rest matched by geodesic distances to anchors on it (anchors.py), kept
+# where that map's geodesic distortion is below ANCHORED_DISTORTION times the other map's and it turns
+# over less than ANCHORED_ORIENTATION of A's area
+PARTIAL_ANCHORED = True
+ANCHORED_KEEP, ANCHORED_SHARE = 0.5, 0.4
+ANCHORED_ZOOM = (20, 100)  # the anchored map smoothed by one-way ZoomOut from 20 to 100 eigenfunctions
+ANCHORED_DISTORTION = 0.5
+ANCHORED_ORIENTATION = 0.25
 
 
 @dataclass
@@ -395,7 +405,8 @@ class Matcher:
                  sinkhorn: bool = True, tta_policy: TTAPolicy | None = None,
                  coord_weight: float = DEFAULT_COORD_WEIGHT, partial_any_up: bool = PARTIAL_ANY_UP,
                  deform=DEFAULT_DEFORM, partial_deform: bool = PARTIAL_DEFORM,
-                 partial_rigid: float | None = PARTIAL_RIGID, rigid_weight: float = PARTIAL_RIGID_WEIGHT):
+                 partial_rigid: float | None = PARTIAL_RIGID, rigid_weight: float = PARTIAL_RIGID_WEIGHT,
+                 partial_anchored: bool = PARTIAL_ANCHORED):
         """tta: "auto" (the adaptive rule, tta_policy or TTAPolicy()) or a fixed number of steps
         of scope tta_scope [default: DEFAULT_TTA]. partial_any_up: a canonical-pose model tries
         every principal axis of a partial A as up (pose.best_pose), not only its second. deform:
@@ -403,13 +414,16 @@ class Matcher:
         coordinate prior on, both shapes up to MAX_TARGETS vertices (network_p2p; () or None: off);
         partial_deform: for a partial A too. partial_rigid: a partial A is registered rigidly onto
         B (rigid.py) and, where the fit's residual is below partial_rigid (B's vertex spacings),
-        matched again with its moved coordinates weighing rigid_weight; None or 0: off."""
+        matched again with its moved coordinates weighing rigid_weight; None or 0: off.
+        partial_anchored: where it does not place A, the anchored map of A's largest placed piece
+        (anchors.py, _anchored); only with partial_rigid on."""
         self.method, self.device, self.cache_dir, self.sample = method, torch.device(device), cache_dir, sample
         self.tta_scope, self.refine, self.feature_weight, self.bijective = tta_scope, refine, feature_weight, bijective
         self.sinkhorn, self.tta_policy, self.coord_weight = sinkhorn, tta_policy or TTAPolicy(), coord_weight
         self.partial_any_up, self.deform = partial_any_up, tuple(tuple(st) for st in deform or ())
         self.partial_deform = partial_deform
         self.partial_rigid, self.rigid_weight = partial_rigid, rigid_weight
+        self.partial_anchored = bool(partial_anchored)
         if method == "network":
             # model None or "auto": one of the installed shipped full-shape models per pair, chosen
             # by the pair loss (model_choice), and for a partial A one of the partial-shape models
@@ -455,11 +469,11 @@ class Matcher:
             p2p_ab, p2p_ba, C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
             info.update(solved)
             fit = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
-            if fit is not None:  # A placed on B: each vertex to its nearest vertex of B
-                p2p_ab = torch.as_tensor(fit.nearest, dtype=torch.int64)
-                k_a, k_b = C_ba.shape
-                C_ba = p2p_to_fmap(p2p_ab, torch.as_tensor(shape_a.evecs_trans[:k_a]),
-                                   torch.as_tensor(shape_b.evecs[:, :k_b]))
+            # A placed on B: each vertex to its nearest vertex of B; else perhaps a piece of it
+            placed = fit.nearest if fit is not None else \
+                self._anchored(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
+            if placed is not None:
+                p2p_ab, C_ba = self._as_map(placed, shape_a, shape_b, C_ba)
             t["network"] = t["map"] = time.perf_counter()
         else:
             diag_a = partial_diag(self.k, area_ratio) if partial else None
@@ -508,7 +522,8 @@ class Matcher:
                 t["network"] = time.perf_counter()
                 mapped = read_map(F_a, F_b)
                 if partial:
-                    keep, stop = info["rigid"]["used"], "rigid"
+                    keep = info["rigid"]["used"] or info.get("anchored", {}).get("used", False)
+                    stop = "rigid" if info["rigid"]["used"] else "anchored"
                 else:
                     info["tta_confidence_first"] = mapped[3]["confidence"]
                     keep, stop = mapped[3]["confidence"] >= policy.confident, "confident"
@@ -563,13 +578,57 @@ class Matcher:
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
         return fit if used else None
 
+    def _anchored(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
+        """(n_a,) the anchored map (anchors.anchored_map; cleaned vertices) of a partial A that the
+        rigid registration did not place, from A's largest piece placed on B (register_part trimmed
+        to ANCHORED_KEEP, from the map p2p_ab's starts and the rotations), where its geodesic
+        distortion is below ANCHORED_DISTORTION times p2p_ab's and it turns over less than
+        ANCHORED_ORIENTATION of A (both read on the map before its smoothing, _smoothed); else None.
+        info["anchored"] says what happened."""
+        if not self.partial_anchored:
+            return None
+        X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
+        starts = dict(map_starts(X_a, X_b, p2p_ab, shape_a.mass), **turn_starts(X_a, X_b, p2p_ab))
+        fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
+        G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(X_b, shape_b.faces)
+        anchored, about = anchored_map(X_a, fit, G_a, G_b)
+        sources = axiomatic.farthest_points(X_a, SOURCES, seed=1)
+        distortion = geodesic_distortion(G_a, G_b, anchored, sources)
+        before = geodesic_distortion(G_a, G_b, p2p_ab, sources)
+        turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
+        used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
+        info["anchored"] = dict(about, distortion=round(distortion, 4), distortion_before=round(before, 4),
+                                orientation=None if turned is None else round(turned, 4), used=bool(used))
+        return self._smoothed(anchored, shape_a, shape_b) if used else None
+
+    @staticmethod
+    def _smoothed(p2p_ab: np.ndarray, shape_a, shape_b) -> np.ndarray:
+        """p2p_ab (cleaned vertices) through one-way ZoomOut over ANCHORED_ZOOM's eigenfunctions:
+        the anchored map's per-vertex noise (graph distances are coarse) smoothed."""
+        (k0, k1), k_max = ANCHORED_ZOOM, min(shape_a.evecs.shape[1], shape_b.evecs.shape[1])
+        evecs_a, evecs_b, evecs_trans_a = (torch.as_tensor(np.asarray(x, dtype=np.float32))
+                                           for x in (shape_a.evecs, shape_b.evecs, shape_a.evecs_trans))
+        k0, k1 = min(k0, k_max), min(k1, k_max)
+        C_ba = p2p_to_fmap(torch.as_tensor(p2p_ab), evecs_trans_a[:k0], evecs_b[:, :k0])
+        p2p, _ = zoomout(C_ba, evecs_a, evecs_b, evecs_trans_a, k1, step=10, faces_b=shape_b.faces)
+        return p2p.numpy()
+
+    @staticmethod
+    def _as_map(p2p_ab: np.ndarray, shape_a, shape_b, C_ba):
+        """(p2p_ab, C_ba) tensors of the point map p2p_ab (cleaned vertices), C_ba of C_ba's size."""
+        p2p = torch.as_tensor(p2p_ab, dtype=torch.int64)
+        k_a, k_b = C_ba.shape
+        C = p2p_to_fmap(p2p, torch.as_tensor(shape_a.evecs_trans[:k_a]), torch.as_tensor(shape_b.evecs[:, :k_b]))
+        return p2p.to(C_ba.device), C.to(device=C_ba.device, dtype=C_ba.dtype)
+
     def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
         """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (_placed), the
         map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
         self.rigid_weight; else the map as it is."""
         fit = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
         if fit is None:
-            return p2p_ab, C_ba
+            anchored = self._anchored(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
+            return (p2p_ab, C_ba) if anchored is None else self._as_map(anchored, shape_a, shape_b, C_ba)
         placed = fit.apply(file_frame_of(shape_a, shape_b))
         to_ops = np.linalg.lstsq(shape_b.vertices.astype(np.float64), ops_b.xyz.cpu().double().numpy(),
                                  rcond=None)[0]  # B's pose frame, if any

@@ -23,6 +23,7 @@ class RigidFit:
     residual: float      # median nearest-vertex distance of the moved A, in B's vertex spacings
     start: str           # which start it came from
     nearest: np.ndarray  # (n_a,) the vertex of B nearest each moved point of A
+    distances: np.ndarray  # (n_a,) the distance to it, in B's vertex spacings
 
     def apply(self, X: np.ndarray) -> np.ndarray:
         """(n, 3) the points X (n, 3) moved: X @ R.T + t."""
@@ -107,33 +108,41 @@ ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
 
 
 def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: dict | None = None,
-                  enough: float | None = None, rounds=ROUNDS) -> RigidFit:
+                  enough: float | None = None, rounds=ROUNDS, keep: float = 0.9, share: float = 0.5) -> RigidFit:
     """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3), from the
     starts {name: (R, t)}: in each round (points, iterations, kept)
-    ICP runs from every remaining start on that many of A's points (a fixed sample), and the
-    `kept` nearest go on; the residual is read on all of A's points. more: further starts, run
-    the same way unless the fit from `starts` already has a residual below `enough`."""
+    ICP (trimmed to the share `keep` nearest pairs) runs from every remaining start on that many
+    of A's points (a fixed sample), and the `kept` fits with the least residual go on; the
+    residual is the `share` quantile of the nearest-vertex distances (the median by default),
+    read on all of A's points at the end. more: further starts, run the same way unless the fit
+    from `starts` already has a residual below `enough`. keep 0.5, share 0.4: the motion that
+    brings the largest piece of A onto B (a torso, where the limbs are posed otherwise)."""
     tree_b = cKDTree(X_b)
     normals_b, spacing_b = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))
-    fit = _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b)
+    args = (X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share)
+    fit = _rounds(starts, *args)[0]
     if more and (enough is None or fit.residual >= enough):
-        other = _rounds(X_a, tree_b, normals_b, order, more, rounds, spacing_b)
+        other = _rounds(more, *args)[0]
         fit = other if other.residual < fit.residual else fit
     return fit
 
 
-def _rounds(X_a, tree_b, normals_b, order, starts, rounds, spacing_b) -> RigidFit:
+def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share) -> list[RigidFit]:
+    """The fits that survive the rounds, best first."""
     names = list(starts)
     R = np.stack([np.asarray(starts[k][0], float) for k in names])
     t = np.stack([np.asarray(starts[k][1], float) for k in names])
     for points, iters, kept in rounds:  # all remaining starts in one batched ICP
-        R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters)
-        best = np.argsort(np.median(dist, axis=1), kind="stable")[:kept]
+        R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters, keep=keep)
+        best = np.argsort(np.quantile(dist, share, axis=1), kind="stable")[:kept]
         R, t, names = R[best], t[best], [names[i] for i in best]
-    dist, idx = tree_b.query(X_a @ R[0].T + t[0])
-    return RigidFit(R=R[0], t=t[0], residual=float(np.median(dist)) / max(spacing_b, 1e-300), start=names[0],
-                    nearest=idx)
+    out = []
+    for Ri, ti, name in zip(R, t, names):
+        dist, idx = tree_b.query(X_a @ Ri.T + ti)
+        out.append(RigidFit(R=Ri, t=ti, residual=float(np.quantile(dist, share)) / max(spacing_b, 1e-300),
+                            start=name, nearest=idx, distances=dist / max(spacing_b, 1e-300)))
+    return sorted(out, key=lambda f: f.residual)
 
 
 def cube_rotations() -> np.ndarray:

@@ -1,0 +1,97 @@
+"""A part in another pose: a rigid piece of it placed on B, and the rest by geodesic distances.
+
+A scan of a person in another pose than the template does not lie on it as one rigid body, but
+its largest near-rigid piece (a torso) does. Registered rigidly with the fit trimmed to half of
+A (rigid.register_part, keep 0.5), that piece gives exact pairs; from anchors spread over it,
+every vertex of A is matched to the vertex of B with the nearest geodesic distances to the
+anchors' images. Geodesic distances survive a change of pose (a near-isometry), and anchors
+placed on both sides of the body tell left from right, which a part's learned features may not.
+
+The map is only as good as the isometry: between different shapes it can be worse than the
+network's, and a piece placed mirrored gives a mirrored map. So `anchored_map` reports two
+residuals for choosing it: the geodesic distortion (`geodesic_distortion`) against the other
+map's, and the share of A's area turned over (confidence.orientation).
+
+Direction: p2p_ab (n_a,) gives for each vertex of A a vertex of B. Points (n, 3) float64 rows
+in one frame and unit (B's unit-area frame in match.py); faces (m, 3), empty for a point cloud.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+from .axiomatic import farthest_points
+from .rigid import RigidFit
+
+ANCHORS = 16           # anchors on the placed piece
+PIECE_DISTANCE = 1.0   # a point of A within this many B vertex spacings of B belongs to the piece
+ANCHOR_DISTANCE = 0.5  # anchors from the piece's points closer than this, where there are enough
+SOURCES = 48           # source vertices of geodesic_distortion
+GRAPH_NEIGHBOURS = 8   # a point cloud's graph: each point to its nearest 8
+
+
+def edge_graph(X: np.ndarray, faces: np.ndarray) -> csr_matrix:
+    """(n, n) symmetric sparse graph of the mesh edges of X (n, 3), weighted by length; for a
+    point cloud (no faces) each point joined to its GRAPH_NEIGHBOURS nearest."""
+    n = len(X)
+    if len(faces):
+        f = np.asarray(faces)
+        i, j = f.ravel(), np.roll(f, -1, axis=1).ravel()
+    else:
+        _, idx = cKDTree(X).query(X, k=min(GRAPH_NEIGHBOURS + 1, n))
+        i, j = np.repeat(np.arange(n), idx.shape[1] - 1), idx[:, 1:].ravel()
+    edges = np.unique(np.sort(np.stack([i, j], 1), axis=1), axis=0)  # each edge once
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    i, j = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
+    length = np.maximum(np.linalg.norm(X[i] - X[j], axis=1), 1e-12)  # a zero length would read as no edge
+    return coo_matrix((length, (i, j)), shape=(n, n)).tocsr()
+
+
+def placed_piece(fit: RigidFit, G_a: csr_matrix) -> np.ndarray:
+    """Indices of A's points in the largest connected piece (along G_a) that fit places within
+    PIECE_DISTANCE of B's vertices."""
+    near = np.flatnonzero(fit.distances < PIECE_DISTANCE)
+    if len(near) == 0:
+        return near
+    _, label = connected_components(G_a[near][:, near], directed=False)
+    return near[label == np.bincount(label).argmax()]
+
+
+def _distances(G: csr_matrix, sources: np.ndarray) -> np.ndarray:
+    """(n, s) graph distances from the sources, unreachable points at 10 times the largest."""
+    D = dijkstra(G, indices=sources).T
+    finite = np.isfinite(D)
+    D[~finite] = 10 * (D[finite].max() if finite.any() else 1.0)
+    return D
+
+
+def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matrix,
+                 anchors: int = ANCHORS) -> tuple[np.ndarray, dict]:
+    """(p2p_ab (n_a,), info): with fit placing A's points X_a (n_a, 3) on B, and G_a, G_b their
+    edge graphs, the points of A's placed piece (placed_piece) to their nearest
+    vertices of B (fit.nearest), every other point to the vertex of B whose graph distances to
+    the anchors' images are nearest its own to the anchors (farthest points of the piece, axiomatic.farthest_points); info:
+    piece (its share of A's points), anchors. Empty piece: fit.nearest."""
+    piece = placed_piece(fit, G_a)
+    if len(piece) < 3:
+        return fit.nearest.copy(), dict(piece=round(len(piece) / len(X_a), 4), anchors=0)
+    tight = piece[fit.distances[piece] < ANCHOR_DISTANCE]
+    among = tight if len(tight) >= anchors else piece
+    anc_a = among[farthest_points(X_a[among], anchors)]
+    D_a, D_b = _distances(G_a, anc_a), _distances(G_b, fit.nearest[anc_a])
+    p2p_ab = cKDTree(D_b).query(D_a)[1]
+    p2p_ab[piece] = fit.nearest[piece]
+    return p2p_ab, dict(piece=round(len(piece) / len(X_a), 4), anchors=int(len(anc_a)))
+
+
+def geodesic_distortion(G_a: csr_matrix, G_b: csr_matrix, p2p_ab: np.ndarray, sources: np.ndarray) -> float:
+    """The mean |d_A(s, x) - d_B(p2p_ab[s], p2p_ab[x])| over the sources s (indices of A) and
+    every point x of A they reach, relative to the mean d_A(s, x): 0 for an isometry matched
+    exactly (graph distances, so a little above 0 for two meshings of one surface)."""
+    D_a = dijkstra(G_a, indices=sources)
+    D_b = dijkstra(G_b, indices=p2p_ab[sources])[:, p2p_ab]
+    ok = np.isfinite(D_a) & (D_a > 0) & np.isfinite(D_b)
+    return float(np.abs(D_a[ok] - D_b[ok]).mean() / max(D_a[ok].mean(), 1e-300)) if ok.any() else float("inf")
+

@@ -1,0 +1,88 @@
+"""anchors.py: the edge graph, the placed piece, the anchored map and the
+geodesic distortion, on a bumpy tube bent at its middle (a limb in another pose)."""
+import unittest
+
+import numpy as np
+
+from fmatch_cli.anchors import anchored_map, edge_graph, geodesic_distortion, placed_piece
+from fmatch_cli.axiomatic import farthest_points
+from fmatch_cli.rigid import map_starts, register_part, turn_starts
+
+
+def bumpy_tube(nx=48, nt=20, length=4.0):
+    """(vertices, faces): an open tube along x, radius 0.5 with two bumps (no symmetry)."""
+    x, th = np.meshgrid(np.linspace(0, length, nx), np.linspace(0, 2 * np.pi, nt, endpoint=False), indexing="ij")
+    r = 0.5 * (1 + 0.5 * np.exp(-(x - 0.8) ** 2 / 0.08 - (1 - np.cos(th - 1.0)) / 0.3)
+               + 0.4 * np.exp(-(x - 3.1) ** 2 / 0.08 - (1 - np.cos(th - 4.0)) / 0.3))
+    v = np.stack([x, r * np.cos(th), r * np.sin(th)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(nt), indexing="ij")
+    a, b = i * nt + j, i * nt + (j + 1) % nt
+    c, d = a + nt, b + nt
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    return v, faces
+
+
+def bent(v, at=2.0, degrees=50.0):
+    """v with every point beyond x = at turned about the z axis through (at, 0, 0): the tube
+    bent at a joint (an isometry on either side of it)."""
+    a = np.radians(degrees)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    out = v.copy()
+    far = v[:, 0] > at
+    out[far] = (v[far] - [at, 0, 0]) @ R.T + [at, 0, 0]
+    return out
+
+
+class TestEdgeGraph(unittest.TestCase):
+    def test_mesh_edges_and_point_cloud_neighbours(self):
+        v, f = bumpy_tube(8, 6)
+        G = edge_graph(v, f)
+        self.assertEqual((G != G.T).nnz, 0)
+        i, j = G.nonzero()
+        np.testing.assert_allclose(G[i, j].A1, np.linalg.norm(v[i] - v[j], axis=1))
+        self.assertEqual(G.nnz, 2 * (3 * len(f) // 2 + 6))  # each inner edge in two faces, the rims in one
+        C = edge_graph(v, np.zeros((0, 3), int))
+        self.assertEqual((C != C.T).nnz, 0)
+        self.assertGreaterEqual(C.getnnz(axis=1).min(), 8)
+
+
+class TestAnchoredMap(unittest.TestCase):
+    def setUp(self):
+        self.v_b, self.f = bumpy_tube()
+        turn = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
+        turn *= np.sign(np.linalg.det(turn))
+        self.v_a = bent(self.v_b) @ turn.T + [0.5, -1.0, 2.0]  # the same tube bent, turned and moved
+        self.G_a, self.G_b = edge_graph(self.v_a, self.f), edge_graph(self.v_b, self.f)
+
+    def fit(self):
+        p2p = np.random.default_rng(0).integers(len(self.v_b), size=len(self.v_a))  # a useless map
+        starts = dict(map_starts(self.v_a, self.v_b, p2p), **turn_starts(self.v_a, self.v_b, p2p))
+        return register_part(self.v_a, self.v_b, starts, keep=0.5, share=0.4)
+
+    def test_a_bent_tube_is_matched_by_its_placed_half(self):
+        fit = self.fit()
+        piece = placed_piece(fit, self.G_a)
+        self.assertGreater(len(piece), 0.3 * len(self.v_a))  # about one side of the joint
+        self.assertLess(len(piece), 0.8 * len(self.v_a))
+        self.assertGreater((fit.nearest[piece] == piece).mean(), 0.85)  # the piece lies on its own place
+        p2p, info = anchored_map(self.v_a, fit, self.G_a, self.G_b)
+        self.assertEqual(info["anchors"], 16)
+        err = np.linalg.norm(self.v_b[p2p] - self.v_b, axis=1)
+        self.assertLess(np.median(err), 0.05)  # the tube's vertex spacing is about 0.09
+        self.assertLess(err.mean(), 0.15)
+        # beyond the piece the rigid motion alone sends points to the wrong place
+        off = np.setdiff1d(np.arange(len(self.v_a)), piece)
+        rigid_err = np.linalg.norm(self.v_b[fit.nearest[off]] - self.v_b[off], axis=1)
+        self.assertLess(err[off].mean(), 0.3 * rigid_err.mean())
+
+    def test_distortion_is_small_for_the_map_and_large_for_a_shuffle(self):
+        sources = farthest_points(self.v_a, 24, seed=1)
+        exact = geodesic_distortion(self.G_a, self.G_b, np.arange(len(self.v_a)), sources)
+        shuffled = geodesic_distortion(self.G_a, self.G_b, np.random.default_rng(0).permutation(len(self.v_a)),
+                                       sources)
+        self.assertLess(exact, 0.05)  # graph distances across the bend change a little
+        self.assertGreater(shuffled, 0.5)
+
+
+if __name__ == "__main__":
+    unittest.main()
