@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from . import axiomatic, confidence
+from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .deform import smooth_displacement
@@ -26,7 +27,6 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
-from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion
 from .rigid import map_starts, register_part, turn_starts
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
@@ -610,7 +610,8 @@ class Matcher:
                                            for x in (shape_a.evecs, shape_b.evecs, shape_a.evecs_trans))
         k0, k1 = min(k0, k_max), min(k1, k_max)
         C_ba = p2p_to_fmap(torch.as_tensor(p2p_ab), evecs_trans_a[:k0], evecs_b[:, :k0])
-        p2p, _ = zoomout(C_ba, evecs_a, evecs_b, evecs_trans_a, k1, step=10, faces_b=shape_b.faces)
+        p2p, _ = zoomout(C_ba, evecs_a, evecs_b, evecs_trans_a, k1, step=10,
+                         faces_b=shape_b.faces if len(shape_b.faces) else None)
         return p2p.numpy()
 
     @staticmethod
@@ -624,7 +625,7 @@ class Matcher:
     def _rigid_rematch(self, F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts, info):
         """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (_placed), the
         map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
-        self.rigid_weight; else the map as it is."""
+        self.rigid_weight; else the anchored map where it is kept (_anchored); else the map as it is."""
         fit = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
         if fit is None:
             anchored = self._anchored(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
