@@ -493,7 +493,8 @@ def bumpy_sphere():
 def bumpy_plate(nx=57, ny=19, length=4.0, width=1.3):
     """(vertices, faces): a 4 x 1.3 grid in the plane z = 0 with two bumps (no symmetry)."""
     x, y = np.meshgrid(np.linspace(0, length, nx), np.linspace(0, width, ny), indexing="ij")
-    z = 0.3 * np.exp(-((x - 0.8) ** 2 + (y - 0.4) ** 2) / 0.06) + 0.25 * np.exp(-((x - 3.1) ** 2 + (y - 0.9) ** 2) / 0.06)
+    z = (0.3 * np.exp(-((x - 0.8) ** 2 + (y - 0.4) ** 2) / 0.06)
+         + 0.25 * np.exp(-((x - 3.1) ** 2 + (y - 0.9) ** 2) / 0.06))
     i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
     a = i * ny + j
     b, c = a + 1, a + ny

@@ -8,9 +8,9 @@ anchors' images. Geodesic distances survive a change of pose (a near-isometry), 
 placed on both sides of the body tell left from right, which a part's learned features may not.
 
 The map is only as good as the isometry: between different shapes it can be worse than the
-network's, and a piece placed mirrored gives a mirrored map. So `anchored_map` reports two
-residuals for choosing it: the geodesic distortion (`geodesic_distortion`) against the other
-map's, and the share of A's area turned over (confidence.orientation).
+network's, and a piece placed mirrored gives a mirrored map. So match.py keeps it only where
+two residuals say so: its geodesic distortion (`geodesic_distortion`) against the network
+map's, and the share of A's area it turns over (confidence.orientation).
 
 Direction: p2p_ab (n_a,) gives for each vertex of A a vertex of B. Points (n, 3) float64 rows
 in one frame and unit (B's unit-area frame in match.py); faces (m, 3), empty for a point cloud.
@@ -70,10 +70,11 @@ def _distances(G: csr_matrix, sources: np.ndarray) -> np.ndarray:
 def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matrix,
                  anchors: int = ANCHORS) -> tuple[np.ndarray, dict]:
     """(p2p_ab (n_a,), info): with fit placing A's points X_a (n_a, 3) on B, and G_a, G_b their
-    edge graphs, the points of A's placed piece (placed_piece) to their nearest
-    vertices of B (fit.nearest), every other point to the vertex of B whose graph distances to
-    the anchors' images are nearest its own to the anchors (farthest points of the piece, axiomatic.farthest_points); info:
-    piece (its share of A's points), anchors. Empty piece: fit.nearest."""
+    edge graphs, the points of A's placed piece (placed_piece) go to their nearest vertices of B
+    (fit.nearest), every other point to the vertex of B whose graph distances to the anchors'
+    images are nearest its own to the anchors (farthest points of the piece, preferring its
+    points within ANCHOR_DISTANCE); info: piece (its share of A's points), anchors. A piece of
+    under 3 points: fit.nearest."""
     piece = placed_piece(fit, G_a)
     if len(piece) < 3:
         return fit.nearest.copy(), dict(piece=round(len(piece) / len(X_a), 4), anchors=0)
