@@ -406,7 +406,8 @@ class TestShippedModel(unittest.TestCase):
         """A bumpy plate folded along a line, cut short, turned and moved, matched to the flat
         plate (a part in another pose: no one rigid motion places it, residual ~2 vertex
         spacings): the anchored map of its larger placed side replaces the network's map and
-        TTA is skipped; without it the map is the network's. Measured: 0.004 against 0.19."""
+        TTA is skipped; without it the map is the network's. Measured: 0.004 against 0.19; the
+        part as a point cloud, 0.10."""
         v_b, f = bumpy_plate()
         keep_f = v_b[f].mean(1)[:, 0] < 3.5  # cut short
         used = np.unique(f[keep_f])
@@ -429,6 +430,14 @@ class TestShippedModel(unittest.TestCase):
                     self.assertEqual((res.info["tta_steps"], res.info["tta_stop"]), (0, "anchored"))
                 else:
                     self.assertNotIn("anchored", res.info)
+            # the part as a point cloud: a k-nearest graph for the distances, no orientation check
+            from conftest import write_mesh
+
+            cloud = write_mesh(os.path.join(d, "folded_points.ply"), folded(v_b)[used] @ q.T + [1.0, 0.5, -2.0])
+            res = Matcher(cache_dir=os.path.join(d, "c"), tta=0).match(cloud, b, partial=True)
+            self.assertTrue(res.info["anchored"]["used"])
+            self.assertIsNone(res.info["anchored"]["orientation"])
+            self.assertLess(np.linalg.norm(v_b[res.p2p_ab] - v_b[used], axis=1).mean(), 0.15)
         self.assertLess(errs[True], 0.03)  # the plate's vertex spacing is about 0.07
         self.assertLess(errs[True], 0.25 * errs[False])
 
