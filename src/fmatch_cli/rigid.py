@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 class RigidFit:
     R: np.ndarray        # (3, 3) proper rotation
     t: np.ndarray        # (3,)
-    residual: float      # median nearest-vertex distance of the moved A, in B's vertex spacings
+    residual: float      # a quantile (by default the median) of `distances`
     start: str           # which start it came from
     nearest: np.ndarray  # (n_a,) the vertex of B nearest each moved point of A
     distances: np.ndarray  # (n_a,) the distance to it, in B's vertex spacings
@@ -121,15 +121,14 @@ def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: dict | N
     normals_b, spacing_b = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))
     args = (X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share)
-    fit = _rounds(starts, *args)[0]
+    fit = _rounds(starts, *args)
     if more and (enough is None or fit.residual >= enough):
-        other = _rounds(more, *args)[0]
+        other = _rounds(more, *args)
         fit = other if other.residual < fit.residual else fit
     return fit
 
 
-def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share) -> list[RigidFit]:
-    """The fits that survive the rounds, best first."""
+def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share) -> RigidFit:
     names = list(starts)
     R = np.stack([np.asarray(starts[k][0], float) for k in names])
     t = np.stack([np.asarray(starts[k][1], float) for k in names])
@@ -137,12 +136,10 @@ def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, shar
         R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters, keep=keep)
         best = np.argsort(np.quantile(dist, share, axis=1), kind="stable")[:kept]
         R, t, names = R[best], t[best], [names[i] for i in best]
-    out = []
-    for Ri, ti, name in zip(R, t, names):
-        dist, idx = tree_b.query(X_a @ Ri.T + ti)
-        out.append(RigidFit(R=Ri, t=ti, residual=float(np.quantile(dist, share)) / max(spacing_b, 1e-300),
-                            start=name, nearest=idx, distances=dist / max(spacing_b, 1e-300)))
-    return sorted(out, key=lambda f: f.residual)
+    dist, idx = tree_b.query(X_a @ R[0].T + t[0])
+    dist = dist / max(spacing_b, 1e-300)
+    return RigidFit(R=R[0], t=t[0], residual=float(np.quantile(dist, share)), start=names[0], nearest=idx,
+                    distances=dist)
 
 
 def cube_rotations() -> np.ndarray:
