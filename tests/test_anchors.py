@@ -3,6 +3,7 @@ geodesic distortion, on a bumpy tube bent at its middle (a limb in another pose)
 import unittest
 
 import numpy as np
+from scipy.sparse.csgraph import dijkstra
 
 from fmatch_cli.anchors import anchored_map, edge_graph, geodesic_distortion, placed_piece
 from fmatch_cli.axiomatic import farthest_points
@@ -22,11 +23,13 @@ def bumpy_tube(nx=48, nt=20, length=4.0):
     return v, faces
 
 
-def bent(v, at=2.0, degrees=50.0):
-    """v with every point beyond x = at turned about the z axis through (at, 0, 0): the tube
-    bent at a joint (an isometry on either side of it)."""
-    a = np.radians(degrees)
-    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+def bent(v, at=2.0, degrees=50.0, plane=(0, 1)):
+    """v with every point beyond x = at turned in the plane of the axes `plane` (by default about
+    the z axis) through (at, 0, 0): a tube bent at a joint, a plate folded along a line (an
+    isometry on either side of it)."""
+    a, (i, j) = np.radians(degrees), plane
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
     out = v.copy()
     far = v[:, 0] > at
     out[far] = (v[far] - [at, 0, 0]) @ R.T + [at, 0, 0]
@@ -77,9 +80,9 @@ class TestAnchoredMap(unittest.TestCase):
 
     def test_distortion_is_small_for_the_map_and_large_for_a_shuffle(self):
         sources = farthest_points(self.v_a, 24, seed=1)
-        exact = geodesic_distortion(self.G_a, self.G_b, np.arange(len(self.v_a)), sources)
-        shuffled = geodesic_distortion(self.G_a, self.G_b, np.random.default_rng(0).permutation(len(self.v_a)),
-                                       sources)
+        D_a = dijkstra(self.G_a, indices=sources)
+        exact = geodesic_distortion(D_a, self.G_b, np.arange(len(self.v_a)), sources)
+        shuffled = geodesic_distortion(D_a, self.G_b, np.random.default_rng(0).permutation(len(self.v_a)), sources)
         self.assertLess(exact, 0.05)  # graph distances across the bend change a little
         self.assertGreater(shuffled, 0.5)
 

@@ -18,6 +18,7 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.rigid import random_rotation  # noqa: E402
 from fmatch_cli.train import Trainer  # noqa: E402
 
+from test_anchors import bent  # noqa: E402
 from test_train import small_cfg, write_spheres  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -416,7 +417,8 @@ class TestShippedModel(unittest.TestCase):
         q = random_rotation(np.random.default_rng(5))
         with tempfile.TemporaryDirectory() as d:
             a, b = os.path.join(d, "folded.obj"), os.path.join(d, "plate.obj")
-            trimesh.Trimesh(folded(v_b)[used] @ q.T + [1.0, 0.5, -2.0], pos[f[keep_f]], process=False).export(a)
+            v_a = bent(v_b, 2.0, 60.0, plane=(0, 2))[used] @ q.T + [1.0, 0.5, -2.0]  # folded, turned, moved
+            trimesh.Trimesh(v_a, pos[f[keep_f]], process=False).export(a)
             trimesh.Trimesh(v_b, f, process=False).export(b)
             errs = {}
             for anchored in (True, False):
@@ -433,7 +435,7 @@ class TestShippedModel(unittest.TestCase):
             # the part as a point cloud: a k-nearest graph for the distances, no orientation check
             from conftest import write_mesh
 
-            cloud = write_mesh(os.path.join(d, "folded_points.ply"), folded(v_b)[used] @ q.T + [1.0, 0.5, -2.0])
+            cloud = write_mesh(os.path.join(d, "folded_points.ply"), v_a)
             res = Matcher(cache_dir=os.path.join(d, "c"), tta=0).match(cloud, b, partial=True)
             self.assertTrue(res.info["anchored"]["used"])
             self.assertIsNone(res.info["anchored"]["orientation"])
@@ -509,17 +511,6 @@ def bumpy_plate(nx=57, ny=19, length=4.0, width=1.3):
     b, c = a + 1, a + ny
     faces = np.concatenate([np.stack([a, c, c + 1], -1).reshape(-1, 3), np.stack([a, c + 1, b], -1).reshape(-1, 3)])
     return np.stack([x, y, z], -1).reshape(-1, 3), faces
-
-
-def folded(v, at=2.0, degrees=60.0):
-    """v with every point beyond x = at turned about the line x = at, z = 0 (a fold: an isometry
-    on either side of it)."""
-    t = np.radians(degrees)
-    R = np.array([[np.cos(t), 0, -np.sin(t)], [0, 1, 0], [np.sin(t), 0, np.cos(t)]])
-    out = v.copy()
-    far = v[:, 0] > at
-    out[far] = (v[far] - [at, 0, 0]) @ R.T + [at, 0, 0]
-    return out
 
 
 def turned_upper_half(path, out):

@@ -87,11 +87,12 @@ def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matri
     return p2p_ab, dict(piece=round(len(piece) / len(X_a), 4), anchors=int(len(anc_a)))
 
 
-def geodesic_distortion(G_a: csr_matrix, G_b: csr_matrix, p2p_ab: np.ndarray, sources: np.ndarray) -> float:
+def geodesic_distortion(D_a: np.ndarray, G_b: csr_matrix, p2p_ab: np.ndarray, sources: np.ndarray) -> float:
     """The mean |d_A(s, x) - d_B(p2p_ab[s], p2p_ab[x])| over the sources s (indices of A) and
     every point x of A they reach, relative to the mean d_A(s, x): 0 for an isometry matched
-    exactly (graph distances, so a little above 0 for two meshings of one surface)."""
-    D_a = dijkstra(G_a, indices=sources)
+    exactly (graph distances, so a little above 0 for two meshings of one surface). D_a (s, n_a):
+    the graph distances on A from the sources, dijkstra(G_a, indices=sources), shared by every
+    map compared."""
     D_b = dijkstra(G_b, indices=p2p_ab[sources])[:, p2p_ab]
     ok = np.isfinite(D_a) & (D_a > 0) & np.isfinite(D_b)
     return float(np.abs(D_a[ok] - D_b[ok]).mean() / max(D_a[ok].mean(), 1e-300)) if ok.any() else float("inf")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.sparse.csgraph import dijkstra
 
 from . import axiomatic, confidence
 from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion
@@ -468,10 +469,10 @@ class Matcher:
             p2p_ab, p2p_ba, C_ba, solved = axiomatic.match_shapes(shape_a, shape_b, transport=not partial)
             p2p_ab, p2p_ba, C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
             info.update(solved)
-            fit = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
+            fit, anchored = self._placed(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid \
+                else (None, None)
             # A placed on B: each vertex to its nearest vertex of B; else perhaps a piece of it
-            placed = fit.nearest if fit is not None else \
-                self._anchored(shape_a, shape_b, p2p_ab.numpy(), info) if partial and self.partial_rigid else None
+            placed = fit.nearest if fit is not None else anchored
             if placed is not None:
                 p2p_ab, C_ba = self._as_map(placed, shape_a, shape_b, C_ba)
             t["network"] = t["map"] = time.perf_counter()
@@ -567,34 +568,36 @@ class Matcher:
         return res
 
     def _placed(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
-        """The rigid.RigidFit that places A (cleaned vertices, in B's unit-area frame,
-        file_frame_of) on B (rigid.register_part from the map p2p_ab's starts, the rotations only
-        where these leave A off B), or None where its residual is not below self.partial_rigid.
-        info["rigid"] says what happened."""
+        """(fit, anchored): the rigid.RigidFit that places A (cleaned vertices, in B's unit-area
+        frame, file_frame_of) on B (rigid.register_part from the map p2p_ab's starts, the rotations
+        only where these leave A off B), or None where its residual is not below
+        self.partial_rigid; then (fit None) the anchored map of _anchored, from the same starts, or
+        None. info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
-        fit = register_part(X_a, X_b, map_starts(X_a, X_b, p2p_ab, shape_a.mass),
-                            more=turn_starts(X_a, X_b, p2p_ab), enough=RIGID_ENOUGH)
+        starts, turns = map_starts(X_a, X_b, p2p_ab, shape_a.mass), turn_starts(X_a, X_b, p2p_ab)
+        fit = register_part(X_a, X_b, starts, more=turns, enough=RIGID_ENOUGH)
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
-        return fit if used else None
+        if used:
+            return fit, None
+        return None, self._anchored(X_a, X_b, dict(starts, **turns), shape_a, shape_b, p2p_ab, info)
 
-    def _anchored(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
-        """(n_a,) the anchored map (anchors.anchored_map; cleaned vertices) of a partial A that the
-        rigid registration did not place, from A's largest piece placed on B (register_part trimmed
-        to ANCHORED_KEEP, from the map p2p_ab's starts and the rotations), where its geodesic
-        distortion is below ANCHORED_DISTORTION times p2p_ab's and it turns over less than
-        ANCHORED_ORIENTATION of A (both read on the map before its smoothing, _smoothed); else None.
-        info["anchored"] says what happened."""
+    def _anchored(self, X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
+        """(n_a,) the anchored map (anchors.anchored_map; cleaned vertices) of a partial A (points
+        X_a in B's frame, B's X_b) that the rigid registration did not place, from A's largest
+        piece placed on B (register_part trimmed to ANCHORED_KEEP, from every one of the rigid
+        registration's starts), where its geodesic distortion is below ANCHORED_DISTORTION times
+        p2p_ab's and it turns over less than ANCHORED_ORIENTATION of A (both read on the map
+        before its smoothing, _smoothed); else None. info["anchored"] says what happened."""
         if not self.partial_anchored:
             return None
-        X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
-        starts = dict(map_starts(X_a, X_b, p2p_ab, shape_a.mass), **turn_starts(X_a, X_b, p2p_ab))
         fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
         G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(X_b, shape_b.faces)
         anchored, about = anchored_map(X_a, fit, G_a, G_b)
         sources = axiomatic.farthest_points(X_a, SOURCES, seed=1)
-        distortion = geodesic_distortion(G_a, G_b, anchored, sources)
-        before = geodesic_distortion(G_a, G_b, p2p_ab, sources)
+        D_a = dijkstra(G_a, indices=sources)
+        distortion = geodesic_distortion(D_a, G_b, anchored, sources)
+        before = geodesic_distortion(D_a, G_b, p2p_ab, sources)
         turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
         used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
         info["anchored"] = dict(about, distortion=round(distortion, 4), distortion_before=round(before, 4),
@@ -626,9 +629,8 @@ class Matcher:
         """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (_placed), the
         map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
         self.rigid_weight; else the anchored map where it is kept (_anchored); else the map as it is."""
-        fit = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
+        fit, anchored = self._placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
         if fit is None:
-            anchored = self._anchored(shape_a, shape_b, p2p_ab.cpu().numpy(), info)
             return (p2p_ab, C_ba) if anchored is None else self._as_map(anchored, shape_a, shape_b, C_ba)
         placed = fit.apply(file_frame_of(shape_a, shape_b))
         to_ops = np.linalg.lstsq(shape_b.vertices.astype(np.float64), ops_b.xyz.cpu().double().numpy(),
