@@ -28,6 +28,7 @@ sys.path.insert(0, HERE)
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.io_maps import read_vertex_list  # noqa: E402
+from fmatch_cli import match as match_mod  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.partial_shapes import partial_shape  # noqa: E402
@@ -129,6 +130,8 @@ def main():
     ap.add_argument("--anchored", choices=("0", "1"), default=None,
                     help="Matcher's partial_anchored: the anchored map of a part the registration does not place "
                          "[default: its default]")
+    ap.add_argument("--spread", type=int, default=None,
+                    help="match.ANCHORED_SPREAD: anchors of the anchored map's second pass, 0 none [default: its default]")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
                     help="print the mean error per trust threshold of the rigid registration, replayed on the "
                          "--rigid 1e9 and --rigid 0 rows of partial_val.json (replay_rigid); nothing is matched")
@@ -157,6 +160,8 @@ def main():
         opts["rigid_weight"] = args.rigid_weight
     if args.anchored is not None:
         opts["partial_anchored"] = args.anchored == "1"
+    if args.spread is not None:
+        match_mod.ANCHORED_SPREAD = args.spread
     if args.method == "zoomout":
         opts = {k: v for k, v in opts.items() if k in ("partial_rigid", "partial_anchored")}
         matcher = Matcher(method="zoomout", **opts)
@@ -188,7 +193,8 @@ def main():
                            + (", rotated" if args.rotate else "")
                            + ("" if args.rigid is None else f", rigid {args.rigid:g}")
                            + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}")
-                           + ("" if args.anchored is None else f", anchored {args.anchored}"))
+                           + ("" if args.anchored is None else f", anchored {args.anchored}")
+                           + ("" if args.spread is None else f", spread {args.spread}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}

@@ -1,11 +1,13 @@
-"""anchors.py: the edge graph, the placed piece, the anchored map and the
-geodesic distortion, on a bumpy tube bent at its middle (a limb in another pose)."""
+"""anchors.py: the edge graph, the placed piece, the map by distances to anchors, the points a
+map keeps consistent, the anchored map and the geodesic distortion, on a bumpy tube bent at its
+middle (a limb in another pose)."""
 import unittest
 
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from fmatch_cli.anchors import anchored_map, edge_graph, geodesic_distortion, placed_piece
+from fmatch_cli.anchors import (anchored_map, by_distances, consistent_points, edge_graph, geodesic_distortion,
+                                placed_piece, spread_map)
 from fmatch_cli.axiomatic import farthest_points
 from fmatch_cli.rigid import map_starts, register_part, turn_starts
 
@@ -77,6 +79,33 @@ class TestAnchoredMap(unittest.TestCase):
         off = np.setdiff1d(np.arange(len(self.v_a)), piece)
         rigid_err = np.linalg.norm(self.v_b[fit.nearest[off]] - self.v_b[off], axis=1)
         self.assertLess(err[off].mean(), 0.3 * rigid_err.mean())
+
+    def test_anchors_spread_over_all_of_a_match_the_far_end_better(self):
+        fit = self.fit()
+        piece = placed_piece(fit, self.G_a)
+        one, _ = anchored_map(self.v_a, fit, self.G_a, self.G_b)
+        two, anchors = spread_map(self.v_a, one, self.G_a, self.G_b, keep=piece)
+        self.assertEqual(anchors, 32)
+        np.testing.assert_array_equal(two[piece], one[piece])
+        err = [np.linalg.norm(self.v_b[p] - self.v_b, axis=1).mean() for p in (one, two)]
+        self.assertLess(err[1], 0.75 * err[0])  # measured: 0.12 -> 0.05
+        self.assertEqual(spread_map(self.v_a, one, self.G_a, self.G_b, spread=0), (one, 0))
+
+    def test_by_distances_from_exact_anchors_is_the_isometry(self):
+        anchors = farthest_points(self.v_a, 16)
+        p2p = by_distances(self.G_a, self.G_b, anchors, anchors)
+        err = np.linalg.norm(self.v_b[p2p] - self.v_b, axis=1)
+        self.assertLess(np.median(err), 0.05)  # the tube's vertex spacing is about 0.09
+
+    def test_consistent_points_leave_out_the_wrong_matches(self):
+        rng = np.random.default_rng(2)
+        p2p = np.arange(len(self.v_a))
+        wrong = rng.random(len(p2p)) < 0.3
+        p2p[wrong] = rng.integers(len(self.v_b), size=int(wrong.sum()))  # 30% sent anywhere
+        off = np.linalg.norm(self.v_b[p2p] - self.v_b, axis=1) > 0.3    # over 3 spacings from their place
+        agree = consistent_points(self.v_a, self.G_a, self.G_b, p2p, samples=120)
+        self.assertGreater(len(agree), 0.5 * 120 * 0.7)  # most of the right ones
+        self.assertEqual(off[agree].sum(), 0)
 
     def test_distortion_is_small_for_the_map_and_large_for_a_shuffle(self):
         sources = farthest_points(self.v_a, 24, seed=1)

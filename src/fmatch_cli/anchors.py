@@ -29,6 +29,9 @@ ANCHORS = 16           # anchors on the placed piece
 PIECE_DISTANCE = 1.0   # a point of A within this many B vertex spacings of B belongs to the piece
 ANCHOR_DISTANCE = 0.5  # anchors from the piece's points closer than this, where there are enough
 SOURCES = 48           # source vertices of geodesic_distortion
+SPREAD = 32            # anchors of the second pass, spread over all of A (0: one pass)
+SAMPLES = 300          # points of A whose images are tested for agreement (consistent_points)
+TOLERANCE = 0.1        # agreement: distances kept within this share of A's mean distance
 GRAPH_NEIGHBOURS = 8   # a point cloud's graph: each point to its nearest 8
 
 
@@ -67,24 +70,66 @@ def _distances(G: csr_matrix, sources: np.ndarray) -> np.ndarray:
     return D
 
 
+def by_distances(G_a: csr_matrix, G_b: csr_matrix, anc_a: np.ndarray, anc_b: np.ndarray) -> np.ndarray:
+    """(n_a,) for each point of A, the vertex of B whose graph distances (G_b) to the anchors
+    anc_b (s,) are nearest its own (G_a) to the anchors anc_a (s,) they correspond to."""
+    return cKDTree(_distances(G_b, anc_b)).query(_distances(G_a, anc_a))[1]
+
+
+def consistent_points(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, p2p_ab: np.ndarray,
+                      samples: int = SAMPLES, tolerance: float = TOLERANCE) -> np.ndarray:
+    """Indices of A's points whose images under p2p_ab keep their graph distances to each other:
+    of `samples` farthest points of X_a, the largest group found with every pairwise
+    |d_A - d_B| under 2 * tolerance times A's mean distance (points taken greedily by the
+    leading eigenvector of the agreement matrix exp(-(|d_A - d_B| / (tolerance * mean))^2),
+    the pair-consistency of spectral matching)."""
+    S = farthest_points(X_a, samples)
+    D_a = _distances(G_a, S)[S]                            # (s, s)
+    E = np.abs(D_a - _distances(G_b, p2p_ab[S])[p2p_ab[S]]) / (max(float(D_a.mean()), 1e-300) * tolerance)
+    M = np.exp(-E ** 2)
+    np.fill_diagonal(M, 0.0)
+    lead = np.abs(np.linalg.eigh(M)[1][:, -1])
+    chosen: list[int] = []
+    for i in np.argsort(-lead, kind="stable"):
+        if all(E[i, j] < 2.0 for j in chosen):
+            chosen.append(int(i))
+    return S[np.array(chosen, dtype=np.int64)]
+
+
 def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matrix,
                  anchors: int = ANCHORS) -> tuple[np.ndarray, dict]:
     """(p2p_ab (n_a,), info): with fit placing A's points X_a (n_a, 3) on B, and G_a, G_b their
     edge graphs, the points of A's placed piece (placed_piece) go to their nearest vertices of B
     (fit.nearest), every other point to the vertex of B whose graph distances to the anchors'
-    images are nearest its own to the anchors (farthest points of the piece, preferring its
-    points within ANCHOR_DISTANCE); info: piece (its share of A's points), anchors. A piece of
-    under 3 points: fit.nearest."""
+    images are nearest its own to the anchors (by_distances; farthest points of the piece,
+    preferring its points within ANCHOR_DISTANCE); info: piece (its share of A's points),
+    anchors. A piece of under 3 points: fit.nearest."""
     piece = placed_piece(fit, G_a)
     if len(piece) < 3:
         return fit.nearest.copy(), dict(piece=round(len(piece) / len(X_a), 4), anchors=0)
     tight = piece[fit.distances[piece] < ANCHOR_DISTANCE]
     among = tight if len(tight) >= anchors else piece
     anc_a = among[farthest_points(X_a[among], anchors)]
-    D_a, D_b = _distances(G_a, anc_a), _distances(G_b, fit.nearest[anc_a])
-    p2p_ab = cKDTree(D_b).query(D_a)[1]
+    p2p_ab = by_distances(G_a, G_b, anc_a, fit.nearest[anc_a])
     p2p_ab[piece] = fit.nearest[piece]
     return p2p_ab, dict(piece=round(len(piece) / len(X_a), 4), anchors=int(len(anc_a)))
+
+
+def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_matrix,
+               keep: np.ndarray | None = None, spread: int = SPREAD) -> tuple[np.ndarray, int]:
+    """(p2p_ab (n_a,), anchors): the map by distances (by_distances) again, from `spread`
+    anchors spread over the points of all of A that p2p_ab keeps consistent
+    (consistent_points), anchored_map's anchors being on one piece, which tells distances far
+    from it poorly; the points `keep` (indices of A, the placed piece) keep their images. Where
+    fewer than 3 points agree, p2p_ab unchanged and 0."""
+    agree = consistent_points(X_a, G_a, G_b, p2p_ab) if spread > 0 else []
+    if len(agree) < 3:
+        return p2p_ab, 0
+    anc_a = agree[farthest_points(X_a[agree], spread)]
+    out = by_distances(G_a, G_b, anc_a, p2p_ab[anc_a])
+    if keep is not None:
+        out[keep] = p2p_ab[keep]
+    return out, int(len(anc_a))
 
 
 def geodesic_distortion(D_a: np.ndarray, G_b: csr_matrix, p2p_ab: np.ndarray, sources: np.ndarray) -> float:

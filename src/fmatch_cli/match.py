@@ -16,7 +16,7 @@ import torch
 from scipy.sparse.csgraph import dijkstra
 
 from . import axiomatic, confidence
-from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion
+from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion, placed_piece, spread_map
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .deform import smooth_displacement
@@ -52,6 +52,7 @@ RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' f
 # over less than ANCHORED_ORIENTATION of A's area
 PARTIAL_ANCHORED = True
 ANCHORED_KEEP, ANCHORED_SHARE = 0.5, 0.4
+ANCHORED_SPREAD = 32  # a kept anchored map matched again from this many anchors over all of A (0: not)
 ANCHORED_ZOOM = (20, 100)  # the anchored map smoothed by one-way ZoomOut from 20 to 100 eigenfunctions
 ANCHORED_DISTORTION = 0.5
 ANCHORED_ORIENTATION = 0.25
@@ -587,8 +588,10 @@ class Matcher:
         X_a in B's frame, B's X_b) that the rigid registration did not place, from A's largest
         piece placed on B (register_part trimmed to ANCHORED_KEEP, from every one of the rigid
         registration's starts), where its geodesic distortion is below ANCHORED_DISTORTION times
-        p2p_ab's and it turns over less than ANCHORED_ORIENTATION of A (both read on the map
-        before its smoothing, _smoothed); else None. info["anchored"] says what happened."""
+        p2p_ab's and it turns over less than ANCHORED_ORIENTATION of A (both read on the map of
+        the first pass); a kept map is matched again from ANCHORED_SPREAD anchors spread over all
+        of A (anchors.spread_map) and smoothed (_smoothed); else None. info["anchored"] says what
+        happened."""
         if not self.partial_anchored:
             return None
         fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
@@ -600,7 +603,10 @@ class Matcher:
         before = geodesic_distortion(D_a, G_b, p2p_ab, sources)
         turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
         used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
-        info["anchored"] = dict(about, distortion=round(distortion, 4), distortion_before=round(before, 4),
+        spread = 0
+        if used and ANCHORED_SPREAD:
+            anchored, spread = spread_map(X_a, anchored, G_a, G_b, keep=placed_piece(fit, G_a), spread=ANCHORED_SPREAD)
+        info["anchored"] = dict(about, spread=spread, distortion=round(distortion, 4), distortion_before=round(before, 4),
                                 orientation=None if turned is None else round(turned, 4), used=bool(used))
         return self._smoothed(anchored, shape_a, shape_b) if used else None
 
