@@ -6,6 +6,8 @@ A (rigid.register_part, keep 0.5), that piece gives exact pairs; from anchors sp
 every vertex of A is matched to the vertex of B with the nearest geodesic distances to the
 anchors' images. Geodesic distances survive a change of pose (a near-isometry), and anchors
 placed on both sides of the body tell left from right, which a part's learned features may not.
+Anchors on one piece tell distances far from it poorly, so a kept map is matched once more
+(`spread_map`) from anchors spread over the points of A whose images it keeps consistent.
 
 The map is only as good as the isometry: between different shapes it can be worse than the
 network's, and a piece placed mirrored gives a mirrored map. So match.py keeps it only where

@@ -16,7 +16,7 @@ import torch
 from scipy.sparse.csgraph import dijkstra
 
 from . import axiomatic, confidence
-from .anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion, placed_piece, spread_map
+from .anchors import SOURCES, SPREAD, anchored_map, edge_graph, geodesic_distortion, placed_piece, spread_map
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .deform import smooth_displacement
@@ -52,7 +52,7 @@ RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' f
 # over less than ANCHORED_ORIENTATION of A's area
 PARTIAL_ANCHORED = True
 ANCHORED_KEEP, ANCHORED_SHARE = 0.5, 0.4
-ANCHORED_SPREAD = 32  # a kept anchored map matched again from this many anchors over all of A (0: not)
+ANCHORED_SPREAD = SPREAD  # a kept anchored map matched again from this many anchors over all of A (0: not)
 ANCHORED_ZOOM = (20, 100)  # the anchored map smoothed by one-way ZoomOut from 20 to 100 eigenfunctions
 ANCHORED_DISTORTION = 0.5
 ANCHORED_ORIENTATION = 0.25
