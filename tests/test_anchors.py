@@ -6,8 +6,8 @@ import unittest
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from fmatch_cli.anchors import (anchored_map, by_distances, consistent_points, edge_graph, geodesic_distortion,
-                                placed_piece, spread_map)
+from fmatch_cli.anchors import (SAMPLES, anchored_map, by_distances, consistent_points, edge_graph,
+                                geodesic_distortion, placed_piece, sample_count, spread_map)
 from fmatch_cli.axiomatic import farthest_points
 from fmatch_cli.rigid import map_starts, register_part, turn_starts
 
@@ -106,6 +106,11 @@ class TestAnchoredMap(unittest.TestCase):
         agree = consistent_points(self.v_a, self.G_a, self.G_b, p2p, samples=120)
         self.assertGreater(len(agree), 0.5 * 120 * 0.7)  # most of the right ones
         self.assertEqual(off[agree].sum(), 0)
+
+    def test_fewer_points_are_tested_on_large_shapes(self):
+        self.assertEqual(sample_count(9400, 10000), SAMPLES)  # SHREC'16's largest pair
+        self.assertLess(sample_count(50_000, 50_000), SAMPLES)
+        self.assertEqual(sample_count(100_000, 200_000), 0)  # too large: the second pass is skipped
 
     def test_distortion_is_small_for_the_map_and_large_for_a_shuffle(self):
         sources = farthest_points(self.v_a, 24, seed=1)

@@ -33,6 +33,8 @@ ANCHOR_DISTANCE = 0.5  # anchors from the piece's points closer than this, where
 SOURCES = 48           # source vertices of geodesic_distortion
 SPREAD = 32            # anchors of the second pass, spread over all of A (0: one pass)
 SAMPLES = 300          # points of A whose images are tested for agreement (consistent_points)
+SAMPLE_BUDGET = 6e6    # ... fewer on large shapes (20k points in all or more): samples x (n_a + n_b) at most
+MIN_SAMPLES = 50
 TOLERANCE = 0.1        # agreement: distances kept within this share of A's mean distance
 GRAPH_NEIGHBOURS = 8   # a point cloud's graph: each point to its nearest 8
 
@@ -78,14 +80,23 @@ def by_distances(G_a: csr_matrix, G_b: csr_matrix, anc_a: np.ndarray, anc_b: np.
     return cKDTree(_distances(G_b, anc_b)).query(_distances(G_a, anc_a))[1]
 
 
+def sample_count(n_a: int, n_b: int) -> int:
+    """How many points consistent_points tests on shapes of n_a and n_b points: SAMPLES, fewer
+    where SAMPLES Dijkstra runs on each graph would pass SAMPLE_BUDGET distances (each run costs
+    time and memory in proportion to the shape's size), and 0 where that leaves fewer than
+    MIN_SAMPLES (over 120k points in all)."""
+    count = int(min(SAMPLES, SAMPLE_BUDGET // max(n_a + n_b, 1)))
+    return count if count >= MIN_SAMPLES else 0
+
+
 def consistent_points(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, p2p_ab: np.ndarray,
-                      samples: int = SAMPLES, tolerance: float = TOLERANCE) -> np.ndarray:
+                      samples: int | None = None, tolerance: float = TOLERANCE) -> np.ndarray:
     """Indices of A's points whose images under p2p_ab keep their graph distances to each other:
-    of `samples` farthest points of X_a, the largest group found with every pairwise
+    of `samples` [default: sample_count] farthest points of X_a, the largest group found with every pairwise
     |d_A - d_B| under 2 * tolerance times A's mean distance (points taken greedily by the
     leading eigenvector of the agreement matrix exp(-(|d_A - d_B| / (tolerance * mean))^2),
     the pair-consistency of spectral matching)."""
-    S = farthest_points(X_a, samples)
+    S = farthest_points(X_a, sample_count(G_a.shape[0], G_b.shape[0]) if samples is None else samples)
     D_a = _distances(G_a, S)[S]                            # (s, s)
     E = np.abs(D_a - _distances(G_b, p2p_ab[S])[p2p_ab[S]]) / (max(float(D_a.mean()), 1e-300) * tolerance)
     M = np.exp(-E ** 2)
@@ -123,8 +134,10 @@ def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_ma
     anchors spread over the points of all of A that p2p_ab keeps consistent
     (consistent_points), anchored_map's anchors being on one piece, which tells distances far
     from it poorly; the points `keep` (indices of A, the placed piece) keep their images. Where
-    fewer than 3 points agree, p2p_ab unchanged and 0."""
-    agree = consistent_points(X_a, G_a, G_b, p2p_ab) if spread > 0 else []
+    fewer than 3 points agree, or the shapes are too large to test any (sample_count 0),
+    p2p_ab unchanged and 0."""
+    tested = spread > 0 and sample_count(G_a.shape[0], G_b.shape[0]) > 0
+    agree = consistent_points(X_a, G_a, G_b, p2p_ab) if tested else []
     if len(agree) < 3:
         return p2p_ab, 0
     anc_a = agree[farthest_points(X_a[agree], spread)]
