@@ -39,7 +39,8 @@ from fmatch_cli.anchors import SOURCES, anchored_map, edge_graph, geodesic_disto
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.rigid import RigidFit, consensus_fit, icp, normals_of, register_part, vertex_spacing  # noqa: E402
+from fmatch_cli.rigid import (consensus_fit, fit_from, normals_of, register_part, surviving_starts,  # noqa: E402
+                              vertex_spacing)
 
 PLACEMENTS = 4
 WIDE_ROUNDS = ((200, 10, 24), (400, 20, 12), (2000, 50, 12))
@@ -51,14 +52,8 @@ def placements(X_a, X_b, starts, keep, share, count=PLACEMENTS):
     and 3 vertex spacings merged into the better."""
     tree_b = cKDTree(X_b)
     normals_b, spacing = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
-    order = np.random.default_rng(0).permutation(len(X_a))
-    names = list(starts)
-    R = np.stack([np.asarray(starts[k][0], float) for k in names])
-    t = np.stack([np.asarray(starts[k][1], float) for k in names])
-    for points, iters, kept in WIDE_ROUNDS:
-        R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters, keep=keep)
-        best = np.argsort(np.quantile(dist, share, axis=1), kind="stable")[:kept]
-        R, t, names = R[best], t[best], [names[i] for i in best]
+    order = np.random.default_rng(0).permutation(len(X_a))  # as register_part's
+    R, t, names = surviving_starts(starts, X_a, tree_b, normals_b, order, WIDE_ROUNDS, keep, share)
     fits, c = [], X_a.mean(0)
     for i in range(len(R)):
         dup = False
@@ -69,10 +64,7 @@ def placements(X_a, X_b, starts, keep, share, count=PLACEMENTS):
                 break
         if dup:
             continue
-        dist, idx = tree_b.query(X_a @ R[i].T + t[i])
-        dist = dist / spacing
-        fits.append(RigidFit(R=R[i], t=t[i], residual=float(np.quantile(dist, share)), start=names[i],
-                             nearest=idx, distances=dist))
+        fits.append(fit_from(R[i], t[i], names[i], X_a, tree_b, spacing, share))
         if len(fits) == count:
             break
     return fits

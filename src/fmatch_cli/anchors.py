@@ -136,8 +136,8 @@ def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_ma
     from it poorly; the points `keep` (indices of A, the placed piece) keep their images. Where
     fewer than 3 points agree, or the shapes are too large to test any (sample_count 0),
     p2p_ab unchanged and 0."""
-    tested = spread > 0 and sample_count(G_a.shape[0], G_b.shape[0]) > 0
-    agree = consistent_points(X_a, G_a, G_b, p2p_ab) if tested else []
+    samples = sample_count(G_a.shape[0], G_b.shape[0]) if spread > 0 else 0
+    agree = consistent_points(X_a, G_a, G_b, p2p_ab, samples=samples) if samples else []
     if len(agree) < 3:
         return p2p_ab, 0
     anc_a = agree[farthest_points(X_a[agree], spread)]

@@ -604,7 +604,7 @@ class Matcher:
         turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
         used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
         spread = 0
-        if used and ANCHORED_SPREAD:
+        if used:
             anchored, spread = spread_map(X_a, anchored, G_a, G_b, keep=placed_piece(fit, G_a), spread=ANCHORED_SPREAD)
         info["anchored"] = dict(about, spread=spread, distortion=round(distortion, 4), distortion_before=round(before, 4),
                                 orientation=None if turned is None else round(turned, 4), used=bool(used))

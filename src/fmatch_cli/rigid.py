@@ -129,6 +129,15 @@ def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: dict | N
 
 
 def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share) -> RigidFit:
+    R, t, names = surviving_starts(starts, X_a, tree_b, normals_b, order, rounds, keep, share)
+    return fit_from(R[0], t[0], names[0], X_a, tree_b, spacing_b, share)
+
+
+def surviving_starts(starts: dict, X_a, tree_b, normals_b, order, rounds, keep, share):
+    """(R (S, 3, 3), t (S, 3), names): the motions that the starts {name: (R, t)} end at after
+    register_part's rounds (points, iterations, kept), best first: each round runs the batched
+    ICP (trimmed to `keep`) from every remaining start on that many points of X_a in `order`
+    and keeps the `kept` with the least `share` quantile of their distances."""
     names = list(starts)
     R = np.stack([np.asarray(starts[k][0], float) for k in names])
     t = np.stack([np.asarray(starts[k][1], float) for k in names])
@@ -136,10 +145,16 @@ def _rounds(starts, X_a, tree_b, normals_b, order, rounds, spacing_b, keep, shar
         R, t, dist = icp(X_a[order[:points]], tree_b, R, t, normals_b, iters=iters, keep=keep)
         best = np.argsort(np.quantile(dist, share, axis=1), kind="stable")[:kept]
         R, t, names = R[best], t[best], [names[i] for i in best]
-    dist, idx = tree_b.query(X_a @ R[0].T + t[0])
+    return R, t, names
+
+
+def fit_from(R: np.ndarray, t: np.ndarray, start: str, X_a: np.ndarray, tree_b: cKDTree, spacing_b: float,
+             share: float = 0.5) -> RigidFit:
+    """The RigidFit of the motion (R, t) of the points X_a onto the vertices of B in tree_b (B's
+    vertex spacing spacing_b): nearest vertices, distances in spacings, their `share` quantile."""
+    dist, idx = tree_b.query(X_a @ R.T + t)
     dist = dist / max(spacing_b, 1e-300)
-    return RigidFit(R=R[0], t=t[0], residual=float(np.quantile(dist, share)), start=names[0], nearest=idx,
-                    distances=dist)
+    return RigidFit(R=R, t=t, residual=float(np.quantile(dist, share)), start=start, nearest=idx, distances=dist)
 
 
 def cube_rotations() -> np.ndarray:
