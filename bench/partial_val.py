@@ -132,6 +132,9 @@ def main():
                          "[default: its default]")
     ap.add_argument("--spread", type=int, default=None,
                     help="match.ANCHORED_SPREAD: anchors of the anchored map's second pass, 0 none [default: its default]")
+    ap.add_argument("--positions", type=int, default=None,
+                    help="match.ANCHORED_POSITIONS: places over B the piece's fit is searched again from, 0 none "
+                         "[default: its default]")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
                     help="print the mean error per trust threshold of the rigid registration, replayed on the "
                          "--rigid 1e9 and --rigid 0 rows of partial_val.json (replay_rigid); nothing is matched")
@@ -162,6 +165,8 @@ def main():
         opts["partial_anchored"] = args.anchored == "1"
     if args.spread is not None:
         match_mod.ANCHORED_SPREAD = args.spread
+    if args.positions is not None:
+        match_mod.ANCHORED_POSITIONS = args.positions
     if args.method == "zoomout":
         opts = {k: v for k, v in opts.items() if k in ("partial_rigid", "partial_anchored")}
         matcher = Matcher(method="zoomout", **opts)

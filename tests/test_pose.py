@@ -183,8 +183,9 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
         # a part the rigid fit does not place gets the anchored map's report, unless --no-anchored
         assert ("anchored" in got) == (flags == ["--rigid"] and not got["rigid"]["used"])
         if "anchored" in got:
-            assert set(got["anchored"]) == {"piece", "anchors", "spread", "distortion", "distortion_before",
-                                            "orientation", "used"}
+            assert set(got["anchored"]) == {"piece", "anchors", "search", "residual", "spread", "distortion",
+                                            "distortion_before", "orientation", "used"}
+            assert got["anchored"]["search"] in ("starts", "positions")
 
 
 def test_axis_frames_offer_every_principal_axis_as_up():

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from fmatch_cli.rigid import cube_rotations, icp, kabsch, map_starts, register_part, turn_starts
+from fmatch_cli.rigid import cube_rotations, icp, kabsch, map_starts, position_starts, register_part, turn_starts
 
 from conftest import icosphere
 
@@ -114,3 +114,24 @@ def test_further_starts_run_only_where_the_first_do_not_place_the_part():
     assert register_part(part, v, good, more=bad, enough=0.5).start == "frame"
     assert register_part(part, v, bad, more=good, enough=0.5).start == "frame"
     assert register_part(part, v, bad, more=good, enough=1e9).start == "half"  # good enough: not run
+
+
+def test_position_starts_put_each_cube_turn_at_places_over_b():
+    """24 turns at each of `count` places; each turn is about A's centroid, so A's centroid lands on
+    the place; some place lies within A's size of where A's centroid belongs, and the starts alone
+    (no map) register the part."""
+    v, _ = _lumpy()
+    part = v[v[:, 0] > 1.2]  # the far end of B, away from B's centroid
+    moved = part @ cube_rotations()[7].T + np.array([3.0, 1.0, -2.0])
+    starts = position_starts(moved, v, count=8)
+    assert len(starts) == 24 * 8
+    c_a = moved.mean(0)
+    places = {tuple(np.round(R @ c_a + t, 9)) for R, t in starts.values()}
+    assert len(places) == 8
+    size = np.sqrt(((part - part.mean(0)) ** 2).sum(1).mean())
+    assert min(np.linalg.norm(np.array(p) - part.mean(0)) for p in places) < size
+    lo, hi = v.min(0), v.max(0)
+    assert all(np.all(np.array(p) >= lo) and np.all(np.array(p) <= hi) for p in places)
+    fit = register_part(moved, v, starts, keep=0.5, share=0.4)
+    assert fit.residual < 1e-3
+    np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)

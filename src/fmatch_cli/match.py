@@ -28,7 +28,7 @@ from .model_choice import AUTO, choose_model
 from .pose import CANDIDATES, up_name, uses_pose
 from .nn.diffusion_net import ShapeOps
 from .preprocess import load_shape
-from .rigid import map_starts, register_part, turn_starts
+from .rigid import map_starts, position_starts, register_part, turn_starts
 
 DEFAULT_TTA = "auto"  # the adaptive rule (TTAPolicy, docs/tta.md); an integer is a fixed number of steps
 DEFAULT_REFINE = 40  # ZoomOut after the feature map, from this many eigenfunctions
@@ -53,6 +53,9 @@ RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' f
 PARTIAL_ANCHORED = True
 ANCHORED_KEEP, ANCHORED_SHARE = 0.5, 0.4
 ANCHORED_SPREAD = SPREAD  # a kept anchored map matched again from this many anchors over all of A (0: not)
+# the piece's fit searched again from the cube's rotations at this many places over B (rigid.position_starts;
+# 0: not), taken where it is tighter and its anchored map less distorted
+ANCHORED_POSITIONS = 16
 ANCHORED_ZOOM = (20, 100)  # the anchored map smoothed by one-way ZoomOut from 20 to 100 eigenfunctions
 ANCHORED_DISTORTION = 0.5
 ANCHORED_ORIENTATION = 0.25
@@ -590,23 +593,35 @@ class Matcher:
         registration's starts), where its geodesic distortion is below ANCHORED_DISTORTION times
         p2p_ab's and it turns over less than ANCHORED_ORIENTATION of A (both read on the map of
         the first pass); a kept map is matched again from ANCHORED_SPREAD anchors spread over all
-        of A (anchors.spread_map) and smoothed (_smoothed); else None. info["anchored"] says what
-        happened."""
+        of A (anchors.spread_map) and smoothed (_smoothed); else None. The piece's fit is searched
+        again from ANCHORED_POSITIONS places over B (rigid.position_starts), and that fit's map
+        replaces the first where its residual and its distortion are both lower. info["anchored"]
+        says what happened."""
         if not self.partial_anchored:
             return None
-        fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
         G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(X_b, shape_b.faces)
-        anchored, about = anchored_map(X_a, fit, G_a, G_b)
         sources = axiomatic.farthest_points(X_a, SOURCES, seed=1)
         D_a = dijkstra(G_a, indices=sources)
+        fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
+        anchored, about = anchored_map(X_a, fit, G_a, G_b)
         distortion = geodesic_distortion(D_a, G_b, anchored, sources)
+        search = "starts"
+        if ANCHORED_POSITIONS:
+            other = register_part(X_a, X_b, position_starts(X_a, X_b, ANCHORED_POSITIONS),
+                                  keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
+            if other.residual < fit.residual:
+                moved, moved_about = anchored_map(X_a, other, G_a, G_b)
+                moved_distortion = geodesic_distortion(D_a, G_b, moved, sources)
+                if moved_distortion < distortion:
+                    fit, anchored, about, distortion, search = other, moved, moved_about, moved_distortion, "positions"
         before = geodesic_distortion(D_a, G_b, p2p_ab, sources)
         turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
         used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
         spread = 0
         if used:
             anchored, spread = spread_map(X_a, anchored, G_a, G_b, keep=placed_piece(fit, G_a), spread=ANCHORED_SPREAD)
-        info["anchored"] = dict(about, spread=spread, distortion=round(distortion, 4), distortion_before=round(before, 4),
+        info["anchored"] = dict(about, search=search, residual=round(fit.residual, 4), spread=spread,
+                                distortion=round(distortion, 4), distortion_before=round(before, 4),
                                 orientation=None if turned is None else round(turned, 4), used=bool(used))
         return self._smoothed(anchored, shape_a, shape_b) if used else None
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .axiomatic import farthest_points
+
 
 @dataclass
 class RigidFit:
@@ -236,6 +238,19 @@ def turn_starts(X_a: np.ndarray, X_b: np.ndarray, p2p_ab: np.ndarray) -> dict:
         for tag, c in (("m", X_b[p2p_ab].mean(0)), ("b", X_b.mean(0))):
             starts[f"turn{i}{tag}"] = (R, c - R @ c_a)
     return starts
+
+
+def position_starts(X_a: np.ndarray, X_b: np.ndarray, count: int = 16, radius: float = 1.0) -> dict:
+    """ICP starts {"at{j}r{i}": (R, t)}: each of the cube's rotations about A's centroid, put at
+    each of `count` places over B: the centroid of B's vertices within `radius` times A's RMS
+    radius of one of B's farthest points (the middle of a region of A's size). A piece that lies
+    on B far from both A's map's targets and B's centroid (turn_starts) starts near it from one."""
+    c_a = X_a.mean(0)
+    size = float(np.sqrt(((X_a - c_a) ** 2).sum(1).mean())) or 1.0
+    tree_b = cKDTree(X_b)
+    places = [X_b[tree_b.query_ball_point(p, radius * size)].mean(0)
+              for p in X_b[farthest_points(X_b, count)]]
+    return {f"at{j}r{i}": (R, c - R @ c_a) for i, R in enumerate(cube_rotations()) for j, c in enumerate(places)}
 
 
 def vertex_spacing(X: np.ndarray, tree: cKDTree | None = None) -> float:
