@@ -1,6 +1,6 @@
 """Partial-shape validation: partial shapes of *training* shapes matched to other training shapes.
 
-    python bench/partial_val.py [--data DIR] [--sets faust,smal] [--pairs 6] [--model auto] [--tta 0]
+    python bench/partial_val.py [--data DIR] [--sets faust,smal] [--pairs 6] [--model auto] [--tta 0] [--repeats 1]
 
 For each validation pair (X, Y) of training shapes (FAUST_r: runs of bench/accuracy.py's
 validation pairs, tr_reg_000-079; SMAL_r: train.txt), X is cut into a partial shape the way
@@ -135,6 +135,8 @@ def main():
     ap.add_argument("--positions", type=int, default=None,
                     help="match.ANCHORED_POSITIONS: places over B the piece's fit is searched again from, 0 none "
                          "[default: its default]")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="match each part this many times; the seconds reported are the median")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
                     help="print the mean error per trust threshold of the rigid registration, replayed on the "
                          "--rigid 1e9 and --rigid 0 rows of partial_val.json (replay_rigid); nothing is matched")
@@ -172,23 +174,27 @@ def main():
         matcher = Matcher(method="zoomout", **opts)
     else:
         matcher = Matcher(model=args.model, tta=tta, **opts)
-    results, rigid = {}, {}
+    results, rigid, seconds = {}, {}, {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):
             for kind, a, b, gt_a, gt_b in partial_pairs(args.data, ds, args.pairs, work, args.min_area,
                                                         args.target, args.rotate):
-                t = time.perf_counter()
-                res = matcher.match(a, b, partial=True, coverage=False)
+                times = []
+                for _ in range(max(1, args.repeats)):
+                    t = time.perf_counter()
+                    res = matcher.match(a, b, partial=True, coverage=False)
+                    times.append(time.perf_counter() - t)
                 mb = load_mesh(b)
                 err = 100 * float(geodesic_errors(mb.vertices[mb.to_cleaned], mb.kept[mb.faces], res.p2p_ab,
                                                   gt_a, gt_b).mean())
                 results.setdefault(f"{ds} {kind}", []).append(err)
                 rigid.setdefault(f"{ds} {kind}", []).append(dict(res.info.get("rigid") or {},
                                                                  anchored=res.info.get("anchored")))
+                seconds.setdefault(f"{ds} {kind}", []).append(round(float(np.median(times)), 2))
                 print(f"  {ds} {kind} {os.path.basename(a)} -> {os.path.basename(b)}: {err:.2f} "
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "
                       f"anchored {res.info.get('anchored')}, "
-                      f"{time.perf_counter() - t:.1f} s)", flush=True)
+                      f"{np.median(times):.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
     label = args.label or ((f"model {args.model}, TTA {args.tta}" if args.method == "network" else "zoomout")
                            + ("" if args.min_area is None else f", min area {args.min_area:g}")
@@ -199,12 +205,13 @@ def main():
                            + ("" if args.rigid is None else f", rigid {args.rigid:g}")
                            + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}")
                            + ("" if args.anchored is None else f", anchored {args.anchored}")
-                           + ("" if args.spread is None else f", spread {args.spread}"))
+                           + ("" if args.spread is None else f", spread {args.spread}")
+                           + ("" if args.positions is None else f", positions {args.positions}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}
     old[label] = dict(summary=summary, errors={k: [round(e, 3) for e in v] for k, v in results.items()},
-                      rigid=rigid)
+                      rigid=rigid, seconds=seconds)
     tmp = out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(old, fh, indent=1)
