@@ -189,11 +189,14 @@ def main():
                                                   gt_a, gt_b).mean())
                 results.setdefault(f"{ds} {kind}", []).append(err)
                 rigid.setdefault(f"{ds} {kind}", []).append(dict(res.info.get("rigid") or {},
-                                                                 anchored=res.info.get("anchored")))
+                                                                 anchored=res.info.get("anchored"),
+                                                                 tta_steps=res.info.get("tta_steps"),
+                                                                 tta_stop=res.info.get("tta_stop")))
                 seconds.setdefault(f"{ds} {kind}", []).append(round(float(np.median(times)), 2))
                 print(f"  {ds} {kind} {os.path.basename(a)} -> {os.path.basename(b)}: {err:.2f} "
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "
                       f"anchored {res.info.get('anchored')}, "
+                      f"TTA {res.info.get('tta_steps')} {res.info.get('tta_stop')}, "
                       f"{np.median(times):.1f} s)", flush=True)
     summary = {k: round(float(np.mean(v)), 3) for k, v in results.items()}
     label = args.label or ((f"model {args.model}, TTA {args.tta}" if args.method == "network" else "zoomout")
