@@ -135,6 +135,9 @@ def main():
     ap.add_argument("--positions", type=int, default=None,
                     help="match.ANCHORED_POSITIONS: places over B the piece's fit is searched again from, 0 none "
                          "[default: its default]")
+    ap.add_argument("--rigid-positions", type=int, default=None,
+                    help="match.RIGID_POSITIONS: places over B the rigid registration also starts from, 0 none "
+                         "[default: its default]")
     ap.add_argument("--repeats", type=int, default=1,
                     help="match each part this many times; the seconds reported are the median")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
@@ -169,6 +172,8 @@ def main():
         match_mod.ANCHORED_SPREAD = args.spread
     if args.positions is not None:
         match_mod.ANCHORED_POSITIONS = args.positions
+    if args.rigid_positions is not None:
+        match_mod.RIGID_POSITIONS = args.rigid_positions
     if args.method == "zoomout":
         opts = {k: v for k, v in opts.items() if k in ("partial_rigid", "partial_anchored")}
         matcher = Matcher(method="zoomout", **opts)
@@ -209,7 +214,8 @@ def main():
                            + ("" if args.rigid_weight is None else f", rigid weight {args.rigid_weight:g}")
                            + ("" if args.anchored is None else f", anchored {args.anchored}")
                            + ("" if args.spread is None else f", spread {args.spread}")
-                           + ("" if args.positions is None else f", positions {args.positions}"))
+                           + ("" if args.positions is None else f", positions {args.positions}")
+                           + ("" if args.rigid_positions is None else f", rigid positions {args.rigid_positions}"))
     print(label, json.dumps(summary))
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}

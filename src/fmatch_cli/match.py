@@ -46,6 +46,7 @@ PARTIAL_DEFORM = False  # the deformation refinement for a partial A too (docs/p
 PARTIAL_RIGID = 1.3
 PARTIAL_RIGID_WEIGHT = 256.0
 RIGID_ENOUGH = 0.5  # below this residual from the map's starts and the files' frame, no rotations are tried
+RIGID_POSITIONS = 16  # above RIGID_ENOUGH after the rotations too: the cube's turns at this many places over B (0: not)
 # where it does not place A: its largest piece placed (fit trimmed to ANCHORED_KEEP of A, scored by the
 # ANCHORED_SHARE quantile) and the rest matched by geodesic distances to anchors on it (anchors.py), kept
 # where that map's geodesic distortion is below ANCHORED_DISTORTION times the other map's and it turns
@@ -580,6 +581,9 @@ class Matcher:
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
         starts, turns = map_starts(X_a, X_b, p2p_ab, shape_a.mass), turn_starts(X_a, X_b, p2p_ab)
         fit = register_part(X_a, X_b, starts, more=turns, enough=RIGID_ENOUGH)
+        if RIGID_POSITIONS and fit.residual >= RIGID_ENOUGH:
+            other = register_part(X_a, X_b, position_starts(X_a, X_b, RIGID_POSITIONS))
+            fit = other if other.residual < fit.residual else fit
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
         if used:
