@@ -575,7 +575,8 @@ class Matcher:
     def _placed(self, shape_a, shape_b, p2p_ab: np.ndarray, info: dict):
         """(fit, anchored): the rigid.RigidFit that places A (cleaned vertices, in B's unit-area
         frame, file_frame_of) on B (rigid.register_part from the map p2p_ab's starts, the rotations
-        only where these leave A off B), or None where its residual is not below
+        only where these leave A off B, and the cube's turns at RIGID_POSITIONS places over B,
+        rigid.position_starts, where the rotations do too), or None where its residual is not below
         self.partial_rigid; then (fit None) the anchored map of _anchored, from the same starts, or
         None. info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
