@@ -105,7 +105,7 @@ class Probe(match_mod.Matcher):
             f = register_part(X_a, X_b, {"truth": (R, t)}, keep=match_mod.ANCHORED_KEEP,
                               share=match_mod.ANCHORED_SHARE)
             cands["truth"] = judged(anchored_map(X_a, f, G_a, G_b)[0], residual=f.residual)
-        fit = register_part(X_a, X_b, starts, more=turns, enough=match_mod.RIGID_ENOUGH)
+        fit = register_part(X_a, X_b, starts, more=(turns,), enough=match_mod.RIGID_ENOUGH)
         cands["rigid"] = judged(fit.nearest, residual=fit.residual)
         for i, f in enumerate(placements(X_a, X_b, dict(starts, **turns), match_mod.ANCHORED_KEEP,
                                          match_mod.ANCHORED_SHARE)):

@@ -91,7 +91,7 @@ def test_cube_rotations_and_a_part_found_from_a_useless_map():
     useless = np.zeros(len(part), dtype=int)
     turns = turn_starts(moved, v, useless)
     assert len(turns) == 2 * 96
-    fit = register_part(moved, v, map_starts(moved, v, useless), more=turns)
+    fit = register_part(moved, v, map_starts(moved, v, useless), more=(turns,))
     assert fit.start.startswith("turn")
     assert fit.residual < 1e-3
     np.testing.assert_allclose(fit.apply(moved), part, atol=1e-4)
@@ -111,9 +111,9 @@ def test_further_starts_run_only_where_the_first_do_not_place_the_part():
     part = v[v[:, 0] > 0.6]
     good = {"frame": (np.eye(3), np.zeros(3))}
     bad = {"half": (_rotation([0, 1, 0], 180), np.zeros(3))}
-    assert register_part(part, v, good, more=bad, enough=0.5).start == "frame"
-    assert register_part(part, v, bad, more=good, enough=0.5).start == "frame"
-    assert register_part(part, v, bad, more=good, enough=1e9).start == "half"  # good enough: not run
+    assert register_part(part, v, good, more=(bad,), enough=0.5).start == "frame"
+    assert register_part(part, v, bad, more=(good,), enough=0.5).start == "frame"
+    assert register_part(part, v, bad, more=(good,), enough=1e9).start == "half"  # good enough: not run
 
 
 def test_position_starts_put_each_cube_turn_at_places_over_b():

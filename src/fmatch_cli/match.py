@@ -581,10 +581,8 @@ class Matcher:
         None. info["rigid"] says what happened."""
         X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
         starts, turns = map_starts(X_a, X_b, p2p_ab, shape_a.mass), turn_starts(X_a, X_b, p2p_ab)
-        fit = register_part(X_a, X_b, starts, more=turns, enough=RIGID_ENOUGH)
-        if RIGID_POSITIONS and fit.residual >= RIGID_ENOUGH:
-            other = register_part(X_a, X_b, position_starts(X_a, X_b, RIGID_POSITIONS))
-            fit = other if other.residual < fit.residual else fit
+        places = (position_starts(X_a, X_b, RIGID_POSITIONS),) if RIGID_POSITIONS else ()
+        fit = register_part(X_a, X_b, starts, more=(turns, *places), enough=RIGID_ENOUGH)
         used = fit.residual < self.partial_rigid
         info["rigid"] = dict(residual=round(fit.residual, 4), start=fit.start, used=bool(used))
         if used:

@@ -109,23 +109,26 @@ def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_
 ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
 
 
-def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: dict | None = None,
+def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: tuple = (),
                   enough: float | None = None, rounds=ROUNDS, keep: float = 0.9, share: float = 0.5) -> RigidFit:
     """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3), from the
     starts {name: (R, t)}: in each round (points, iterations, kept)
     ICP (trimmed to the share `keep` nearest pairs) runs from every remaining start on that many
     of A's points (a fixed sample), and the `kept` fits with the least residual go on; the
     residual is the `share` quantile of the nearest-vertex distances (the median by default),
-    read on all of A's points at the end. more: further starts, run the same way unless the fit
-    from `starts` already has a residual below `enough`. keep 0.5, share 0.4: the motion that
+    read on all of A's points at the end. more: further sets of starts, each run the same way
+    (and its fit kept where its residual is lower) unless the best fit so far already has a
+    residual below `enough`. keep 0.5, share 0.4: the motion that
     brings the largest piece of A onto B (a torso, where the limbs are posed otherwise)."""
     tree_b = cKDTree(X_b)
     normals_b, spacing_b = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))
     args = (X_a, tree_b, normals_b, order, rounds, spacing_b, keep, share)
     fit = _rounds(starts, *args)
-    if more and (enough is None or fit.residual >= enough):
-        other = _rounds(more, *args)
+    for further in more:
+        if enough is not None and fit.residual < enough:
+            break
+        other = _rounds(further, *args)
         fit = other if other.residual < fit.residual else fit
     return fit
 
