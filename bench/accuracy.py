@@ -82,6 +82,7 @@ def run(matcher, pairs, label, progress=True):
     """Match every pair; the row: mean error, AUC, median seconds, per-pair errors, TTA steps,
     and each pair's confidence and residuals with their Spearman rank correlation to the error."""
     geo, errs, secs, per_pair, steps, scopes, first, conf, resid, chosen = {}, [], [], [], [], [], [], [], [], []
+    distortions, kept = [], []
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
@@ -90,6 +91,9 @@ def run(matcher, pairs, label, progress=True):
         scopes.append(res.info.get("tta_scope") or "-")
         first.append(res.info.get("tta_loss_first"))
         chosen.append(res.info.get("model", "-"))
+        distortions.append([res.info[k] for k in ("tta_distortion_first", "tta_distortion")]
+                           if "tta_distortion" in res.info else None)
+        kept.append(res.info.get("tta_kept", "adapted" if res.info.get("tta_steps") else None))
         gta, gtb = ground_truth(load_mesh(a), b, ga, gb)
         if b not in geo:
             mb = load_mesh(b)
@@ -109,7 +113,9 @@ def run(matcher, pairs, label, progress=True):
                 median_seconds=float(statistics.median(secs)), mean_seconds=float(np.mean(secs)),
                 mean_tta_steps=float(np.mean(steps)), tta_scopes={s: scopes.count(s) for s in set(scopes)},
                 models={m: chosen.count(m) for m in set(chosen)},
-                per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first, seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
+                per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first,
+                per_pair_tta_distortions=distortions, per_pair_tta_kept=kept,
+                seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
                 spearman=spearman(conf, per_pair))
 
 
@@ -270,6 +276,11 @@ def tta_policy(spec):
     kw = {}
     for item in (spec.split(",") if spec else []):
         key, value = item.split("=")
+        if fields[key] == "bool":
+            if value.lower() not in ("true", "false"):
+                sys.exit(f"--tta-policy {key}={value}: expected true or false")
+            kw[key] = value.lower() == "true"
+            continue
         kw[key] = (value if fields[key] == "str" else None if value.lower() == "none" else
                    int(value) if fields[key] == "int" else float(value))
     return TTAPolicy(**kw)

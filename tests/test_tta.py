@@ -16,7 +16,7 @@ torch.set_num_threads(1)
 
 from fmatch_cli.checkpoint import load_model  # noqa: E402
 from fmatch_cli.errors import FmatchError  # noqa: E402
-from fmatch_cli.match import Matcher, TTAPolicy, adaptive_tta, loss_plateau  # noqa: E402
+from fmatch_cli.match import Matcher, TTAPolicy, adaptive_tta, loss_plateau, map_distortions  # noqa: E402
 from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
 from fmatch_cli.preprocess import load_shape  # noqa: E402
 from fmatch_cli.train import Trainer  # noqa: E402
@@ -67,7 +67,8 @@ class TestAdaptiveTTA(unittest.TestCase):
         cls.model_path = os.path.join(cls.tmp.name, "tiny.pt")
         Trainer(cls.files, small_cfg(5), cls.model_path, cache_dir=cls.cache, log=lambda *a: None).run()
         cls.model, cfg = load_model(cls.model_path)
-        cls.ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), cls.cache)[1]) for f in cls.files]
+        cls.shapes = [load_shape(f, int(cfg["k"]), cls.cache)[1] for f in cls.files]
+        cls.ops = [ShapeOps.from_shape(s) for s in cls.shapes]
 
     @classmethod
     def tearDownClass(cls):
@@ -137,11 +138,42 @@ class TestAdaptiveTTA(unittest.TestCase):
             return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
                 self.files[1], self.files[2]).info
         kept, doubted = info(0.0), info(1.01)  # every map is at least 0 and below 1.01 confident
+        self.assertIn("tta_distortion_first", doubted)
         self.assertEqual((kept["tta_steps"], kept["tta_stop"]), (0, "confident"))
         # the last block too, whatever the first loss, for exactly doubtful_steps steps
         self.assertEqual((doubted["tta_scope"], doubted["tta_steps"], doubted["tta_stop"]), ("head", 7, "budget"))
         self.assertEqual(kept["tta_confidence_first"], doubted["tta_confidence_first"])
-        self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
+        if doubted.get("tta_kept") != "trained":
+            self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
+
+    def test_map_distortions_of_the_identity_and_of_a_shuffle(self):
+        shape = self.shapes[1]
+        n = shape.vertices.shape[0]
+        exact, shuffled = map_distortions(shape, shape, [np.arange(n), np.random.default_rng(0).permutation(n)])
+        self.assertLess(exact, 1e-9)
+        self.assertGreater(shuffled, 0.3)
+
+    def test_a_doubtful_pair_keeps_the_map_of_lower_distortion(self):
+        import fmatch_cli.match as match_mod
+
+        def info(distortions, select=True):
+            policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=5,
+                               confident=1.01, select=select)
+            real = match_mod.map_distortions
+            match_mod.map_distortions = lambda shape_a, shape_b, maps: distortions
+            try:
+                return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
+                    self.files[1], self.files[2]).info
+            finally:
+                match_mod.map_distortions = real
+        trained, adapted, unselected = info([0.1, 0.2]), info([0.2, 0.1]), info([0.1, 0.2], select=False)
+        self.assertEqual(trained["tta_kept"], "trained")
+        self.assertEqual(trained["confidence"], trained["tta_confidence_first"])  # the first map was written
+        self.assertEqual((adapted["tta_kept"], unselected["tta_kept"]), ("adapted", "adapted"))
+        self.assertEqual(adapted["confidence"], unselected["confidence"])  # the adapted map, as without select
+        self.assertNotEqual(adapted["confidence"], trained["confidence"])
+        self.assertEqual((trained["tta_distortion_first"], trained["tta_distortion"]), (0.1, 0.2))
+        self.assertEqual(trained["tta_steps"], 5)  # the steps were taken either way
 
     def test_cli_json_shows_the_rule_and_refuses_a_bad_value(self):
         out = os.path.join(self.tmp.name, "m.txt")

@@ -332,8 +332,9 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default="auto", type=TTASteps(), show_default=True,
               help="Test-time adaptation: 'auto' keeps a map of the trained weights that is at least 0.5 "
-                   "confident and adapts the last block for 60 steps where it is less (a partial A: while "
-                   "the loss falls; docs/tta.md); N: exactly N steps of --tta-scope (0: none).")
+                   "confident and adapts the last block for 60 steps where it is less, then writes the less "
+                   "distorted of the two maps (a partial A: adapts while the loss falls; docs/tta.md); N: "
+                   "exactly N steps of --tta-scope (0: none).")
 @click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), default="last", show_default=True,
               help="Weights a fixed --tta N adapts: the last block, output layer and solver (head), the output "
                    "layer and solver (last), or all.")
@@ -522,6 +523,8 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     elif not quiet:
         tta = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
                if res.info.get("tta_steps") else "")
+        if res.info.get("tta_kept") == "trained":
+            tta += ", the trained weights' map kept (less distorted)"
         placed = ", A placed on B rigidly" if res.info.get("rigid", {}).get("used") else \
             ", A's largest piece placed on B" if res.info.get("anchored", {}).get("used") else ""
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "

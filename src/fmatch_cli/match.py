@@ -100,8 +100,9 @@ class TTAPolicy:
 
     Two full shapes are first matched with the trained weights: a map at least `confident`
     (confidence.score) is kept without adaptation; after a less confident one far_scope adapts
-    for doubtful_steps steps and that map is kept. None: no such test (and never for a
-    partial A); then the rule below decides.
+    for doubtful_steps steps, and with `select` the adapted map is kept only where its geodesic
+    distortion (map_distortions) is not above the trained weights' map's. None: no such test
+    (and never for a partial A); then the rule below decides.
 
     The first loss (of the trained weights) says how far the pair is from what the model was
     trained on. Below far_loss near_scope adapts (by default the output layer and solver,
@@ -119,6 +120,7 @@ class TTAPolicy:
     near_scope: str = "last"
     confident: float | None = confidence.LOW_CONFIDENCE  # the warning's threshold
     doubtful_steps: int = 60     # far_scope steps after a map below `confident`
+    select: bool = True          # after a doubtful map: keep the trained weights' map where its distortion is lower
 
 
 def loss_plateau(losses, window: int, min_drop: float) -> bool:
@@ -519,7 +521,7 @@ class Matcher:
                 p2p_ab, p2p_ba = p2p_ab.cpu().numpy(), None if p2p_ba is None else p2p_ba.cpu().numpy()
                 return p2p_ab, C_ba, p2p_ba, map_confidence(shape_a, shape_b, p2p_ab, p2p_ba)
 
-            model, mapped, policy = models[name], None, self.tta_policy
+            model, mapped, first, policy = models[name], None, None, self.tta_policy
             if self.tta == "auto" and (self.partial_rigid if partial else policy.confident is not None):
                 # the trained weights' map first: kept where it is confident (full shapes) or where
                 # the rigid registration placed A (a part); otherwise adapted
@@ -535,7 +537,7 @@ class Matcher:
                     keep, stop = mapped[3]["confidence"] >= policy.confident, "confident"
                 tta_info = dict(tta_steps=0, tta_scope=None, tta_stop=stop)
                 if not keep:
-                    mapped = None
+                    first, mapped = mapped, None
                     model, (F_a, F_b), tta_info = adaptive_tta(model, ops_a, ops_b, policy, self.sample,
                                                                partial_a=diag_a, doubtful=not partial)
             elif self.tta == "auto":
@@ -549,6 +551,13 @@ class Matcher:
             if mapped is None:
                 t["network"] = time.perf_counter()
                 mapped = read_map(F_a, F_b)
+                if first is not None and not partial:  # a doubtful map adapted: the two maps' distortions
+                    d_first, d_adapted = map_distortions(shape_a, shape_b, (first[0], mapped[0]))
+                    trained = policy.select and d_first < d_adapted
+                    tta_info.update(tta_distortion_first=round(d_first, 4), tta_distortion=round(d_adapted, 4),
+                                    tta_kept="trained" if trained else "adapted")
+                    if trained:
+                        mapped, model = first, models[name]
             p2p_ab, C_ba, p2p_ba, confident = mapped
             info.update(tta="auto" if self.tta == "auto" else "fixed", **tta_info, **opts, **model.learned())
             t["map"] = time.perf_counter()
@@ -679,6 +688,17 @@ def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
     res = confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba)
     return dict(confidence=round(confidence.score(res), 4),
                 residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
+
+
+def map_distortions(shape_a, shape_b, maps, sources: int = SOURCES) -> list[float]:
+    """Each map p2p_ab's (cleaned vertices) geodesic distortion (anchors.geodesic_distortion)
+    between two full shapes, each in its own unit-area frame, from the same `sources` farthest
+    points of A."""
+    G_a, G_b = edge_graph(shape_a.vertices.astype(np.float64), shape_a.faces), \
+        edge_graph(shape_b.vertices.astype(np.float64), shape_b.faces)
+    src = axiomatic.farthest_points(shape_a.vertices.astype(np.float64), sources, seed=1)
+    D_a = dijkstra(G_a, indices=src)
+    return [geodesic_distortion(D_a, G_b, np.asarray(p2p), src) for p2p in maps]
 
 
 def looks_partial(mesh_a, area_ratio: float) -> bool:
