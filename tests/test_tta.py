@@ -8,13 +8,16 @@ import subprocess
 import sys
 import tempfile
 import unittest
+from unittest import mock
 
 import numpy as np
 import torch
+from click.testing import CliRunner
 
 torch.set_num_threads(1)
 
 from fmatch_cli.checkpoint import load_model  # noqa: E402
+from fmatch_cli.cli import cli  # noqa: E402
 from fmatch_cli.errors import FmatchError  # noqa: E402
 from fmatch_cli.match import Matcher, TTAPolicy, adaptive_tta, loss_plateau, map_distortions  # noqa: E402
 from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
@@ -132,9 +135,9 @@ class TestAdaptiveTTA(unittest.TestCase):
             Matcher(self.model_path, tta="often")
 
     def test_a_doubtful_map_adapts_the_last_block_and_a_confident_one_nothing(self):
-        def info(confident):
+        def info(confident):  # select=False: the adapted map is written whatever its distortion
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=7,
-                               confident=confident)
+                               confident=confident, select=False)
             return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
                 self.files[1], self.files[2]).info
         kept, doubted = info(0.0), info(1.01)  # every map is at least 0 and below 1.01 confident
@@ -143,8 +146,7 @@ class TestAdaptiveTTA(unittest.TestCase):
         # the last block too, whatever the first loss, for exactly doubtful_steps steps
         self.assertEqual((doubted["tta_scope"], doubted["tta_steps"], doubted["tta_stop"]), ("head", 7, "budget"))
         self.assertEqual(kept["tta_confidence_first"], doubted["tta_confidence_first"])
-        if doubted.get("tta_kept") != "trained":
-            self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
+        self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
 
     def test_map_distortions_of_the_identity_and_of_a_shuffle(self):
         shape = self.shapes[1]
@@ -154,18 +156,12 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertGreater(shuffled, 0.3)
 
     def test_a_doubtful_pair_keeps_the_map_of_lower_distortion(self):
-        import fmatch_cli.match as match_mod
-
         def info(distortions, select=True):
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=5,
                                confident=1.01, select=select)
-            real = match_mod.map_distortions
-            match_mod.map_distortions = lambda shape_a, shape_b, maps: distortions
-            try:
+            with mock.patch("fmatch_cli.match.map_distortions", return_value=distortions):
                 return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
                     self.files[1], self.files[2]).info
-            finally:
-                match_mod.map_distortions = real
         trained, adapted, unselected = info([0.1, 0.2]), info([0.2, 0.1]), info([0.1, 0.2], select=False)
         self.assertEqual(trained["tta_kept"], "trained")
         self.assertEqual(trained["confidence"], trained["tta_confidence_first"])  # the first map was written
@@ -174,6 +170,15 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertNotEqual(adapted["confidence"], trained["confidence"])
         self.assertEqual((trained["tta_distortion_first"], trained["tta_distortion"]), (0.1, 0.2))
         self.assertEqual(trained["tta_steps"], 5)  # the steps were taken either way
+
+    def test_cli_summary_says_the_trained_weights_map_was_kept(self):
+        out = os.path.join(self.tmp.name, "kept.txt")
+        args = ["match", self.files[0], self.files[0], "-o", out, "--model", self.model_path,
+                "--cache-dir", self.cache]
+        with mock.patch("fmatch_cli.match.map_distortions", return_value=[0.1, 0.2]):
+            r = CliRunner().invoke(cli, args)
+        self.assertEqual(r.exit_code, 0, r.output)
+        self.assertIn("the trained weights' map kept (less distorted)", r.stderr)
 
     def test_cli_json_shows_the_rule_and_refuses_a_bad_value(self):
         out = os.path.join(self.tmp.name, "m.txt")
