@@ -196,7 +196,10 @@ def main():
                 rigid.setdefault(f"{ds} {kind}", []).append(dict(res.info.get("rigid") or {},
                                                                  anchored=res.info.get("anchored"),
                                                                  tta_steps=res.info.get("tta_steps"),
-                                                                 tta_stop=res.info.get("tta_stop")))
+                                                                 tta_stop=res.info.get("tta_stop"),
+                                                                 tta_distortions=[res.info.get(k) for k in (
+                                                                     "tta_distortion_first", "tta_distortion")],
+                                                                 tta_kept=res.info.get("tta_kept")))
                 seconds.setdefault(f"{ds} {kind}", []).append(round(float(np.median(times)), 2))
                 print(f"  {ds} {kind} {os.path.basename(a)} -> {os.path.basename(b)}: {err:.2f} "
                       f"(model {res.info.get('model')}, pose {res.info.get('pose')}, rigid {res.info.get('rigid')}, "

@@ -101,8 +101,9 @@ class TTAPolicy:
     Two full shapes are first matched with the trained weights: a map at least `confident`
     (confidence.score) is kept without adaptation; after a less confident one far_scope adapts
     for doubtful_steps steps, and with `select` the adapted map is kept only where its geodesic
-    distortion (map_distortions) is not above the trained weights' map's. None: no such test
-    (and never for a partial A); then the rule below decides.
+    distortion (map_distortions) is not above the trained weights' map's (a partial A's adapted
+    map is always kept). None: no such test (and never for a partial A); then the rule below
+    decides.
 
     The first loss (of the trained weights) says how far the pair is from what the model was
     trained on. Below far_loss near_scope adapts (by default the output layer and solver,
@@ -551,9 +552,11 @@ class Matcher:
             if mapped is None:
                 t["network"] = time.perf_counter()
                 mapped = read_map(F_a, F_b)
-                if first is not None and not partial:  # a doubtful map adapted: the two maps' distortions
-                    d_first, d_adapted = map_distortions(shape_a, shape_b, (first[0], mapped[0]))
-                    trained = policy.select and d_first < d_adapted
+                if first is not None:  # a doubtful map (a part not placed) adapted: the two maps' distortions
+                    d_first, d_adapted = map_distortions(shape_a, shape_b, (first[0], mapped[0]), partial=partial)
+                    # a part's adapted map is written as it is: on 15 adapted validation parts the
+                    # lower distortion scored 31.52 against 31.32 for the adapted map (docs/tta.md)
+                    trained = policy.select and not partial and d_first < d_adapted
                     tta_info.update(tta_distortion_first=round(d_first, 4), tta_distortion=round(d_adapted, 4),
                                     tta_kept="trained" if trained else "adapted")
                     if trained:
@@ -690,13 +693,13 @@ def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
                 residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
 
 
-def map_distortions(shape_a, shape_b, maps, sources: int = SOURCES) -> list[float]:
-    """Each map p2p_ab's (cleaned vertices) geodesic distortion (anchors.geodesic_distortion)
-    between two full shapes, each in its own unit-area frame, from the same `sources` farthest
-    points of A."""
-    G_a, G_b = edge_graph(shape_a.vertices.astype(np.float64), shape_a.faces), \
-        edge_graph(shape_b.vertices.astype(np.float64), shape_b.faces)
-    src = axiomatic.farthest_points(shape_a.vertices.astype(np.float64), sources, seed=1)
+def map_distortions(shape_a, shape_b, maps, sources: int = SOURCES, partial: bool = False) -> list[float]:
+    """Each map p2p_ab's (cleaned vertices) geodesic distortion (anchors.geodesic_distortion),
+    from the same `sources` farthest points of A: two full shapes each in its own unit-area
+    frame, a partial A in B's (file_frame_of)."""
+    X_a = file_frame_of(shape_a, shape_b) if partial else shape_a.vertices.astype(np.float64)
+    G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(shape_b.vertices.astype(np.float64), shape_b.faces)
+    src = axiomatic.farthest_points(X_a, sources, seed=1)
     D_a = dijkstra(G_a, indices=src)
     return [geodesic_distortion(D_a, G_b, np.asarray(p2p), src) for p2p in maps]
 
