@@ -30,12 +30,11 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
 from partial_val import partial_pairs  # noqa: E402
-from scipy.sparse.csgraph import dijkstra  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from fmatch_cli import axiomatic, confidence  # noqa: E402
+from fmatch_cli import confidence  # noqa: E402
 from fmatch_cli import match as match_mod  # noqa: E402
-from fmatch_cli.anchors import SOURCES, anchored_map, edge_graph, geodesic_distortion  # noqa: E402
+from fmatch_cli.anchors import anchored_map, distortion_of, edge_graph  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.maps import to_original  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
@@ -90,12 +89,11 @@ class Probe(match_mod.Matcher):
         starts = match_mod.map_starts(X_a, X_b, p2p_ab, shape_a.mass)
         turns = match_mod.turn_starts(X_a, X_b, p2p_ab)
         G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(X_b, shape_b.faces)
-        sources = axiomatic.farthest_points(X_a, SOURCES, seed=1)
-        D_a = dijkstra(G_a, indices=sources)
+        distortion_ab = distortion_of(X_a, G_a, G_b)
 
         def judged(p2p, **extra):
             turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, p2p)
-            return dict(extra, p2p=np.asarray(p2p), distortion=geodesic_distortion(D_a, G_b, p2p, sources),
+            return dict(extra, p2p=np.asarray(p2p), distortion=distortion_ab(p2p),
                         orientation=turned)
 
         cands = {"network": judged(p2p_ab)}

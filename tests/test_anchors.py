@@ -6,8 +6,8 @@ import unittest
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from fmatch_cli.anchors import (SAMPLES, anchored_map, by_distances, consistent_points, edge_graph,
-                                geodesic_distortion, placed_piece, sample_count, spread_map)
+from fmatch_cli.anchors import (SAMPLES, SOURCES, anchored_map, by_distances, consistent_points, distortion_of,
+                                edge_graph, geodesic_distortion, placed_piece, sample_count, spread_map)
 from fmatch_cli.axiomatic import farthest_points
 from fmatch_cli.rigid import map_starts, register_part, turn_starts
 
@@ -119,6 +119,13 @@ class TestAnchoredMap(unittest.TestCase):
         shuffled = geodesic_distortion(D_a, self.G_b, np.random.default_rng(0).permutation(len(self.v_a)), sources)
         self.assertLess(exact, 0.05)  # graph distances across the bend change a little
         self.assertGreater(shuffled, 0.5)
+
+    def test_distortion_of_reads_every_map_from_the_same_sources(self):
+        sources = farthest_points(self.v_a, SOURCES, seed=1)
+        D_a = dijkstra(self.G_a, indices=sources)
+        distortion_ab = distortion_of(self.v_a, self.G_a, self.G_b)
+        for p2p in (np.arange(len(self.v_a)), np.random.default_rng(1).permutation(len(self.v_a))):
+            self.assertEqual(distortion_ab(p2p), geodesic_distortion(D_a, self.G_b, p2p, sources))
 
 
 if __name__ == "__main__":

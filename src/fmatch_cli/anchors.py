@@ -147,6 +147,14 @@ def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_ma
     return out, int(len(anc_a))
 
 
+def distortion_of(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, sources: int = SOURCES):
+    """p2p_ab -> its geodesic_distortion (float), read from `sources` farthest points of A (X_a),
+    whose graph distances on A (G_a) are computed once here for every map measured."""
+    src = farthest_points(X_a, sources, seed=1)
+    D_a = dijkstra(G_a, indices=src)
+    return lambda p2p_ab: geodesic_distortion(D_a, G_b, np.asarray(p2p_ab), src)
+
+
 def geodesic_distortion(D_a: np.ndarray, G_b: csr_matrix, p2p_ab: np.ndarray, sources: np.ndarray) -> float:
     """The mean |d_A(s, x) - d_B(p2p_ab[s], p2p_ab[x])| over the sources s (indices of A) and
     every point x of A they reach, relative to the mean d_A(s, x): 0 for an isometry matched

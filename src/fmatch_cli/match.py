@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.sparse.csgraph import dijkstra
 
 from . import axiomatic, confidence
-from .anchors import SOURCES, SPREAD, anchored_map, edge_graph, geodesic_distortion, placed_piece, spread_map
+from .anchors import SOURCES, SPREAD, anchored_map, distortion_of, edge_graph, placed_piece, spread_map
 from .checkpoint import PARTIAL_MODELS, installed_models, load_model
 from .coverage import coverage_mask, coverage_summary
 from .deform import smooth_displacement
@@ -615,21 +614,20 @@ class Matcher:
         if not self.partial_anchored:
             return None
         G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(X_b, shape_b.faces)
-        sources = axiomatic.farthest_points(X_a, SOURCES, seed=1)
-        D_a = dijkstra(G_a, indices=sources)
+        distortion_ab = distortion_of(X_a, G_a, G_b)
         fit = register_part(X_a, X_b, starts, keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
         anchored, about = anchored_map(X_a, fit, G_a, G_b)
-        distortion = geodesic_distortion(D_a, G_b, anchored, sources)
+        distortion = distortion_ab(anchored)
         search = "starts"
         if ANCHORED_POSITIONS:
             other = register_part(X_a, X_b, position_starts(X_a, X_b, ANCHORED_POSITIONS),
                                   keep=ANCHORED_KEEP, share=ANCHORED_SHARE)
             if other.residual < fit.residual:
                 moved, moved_about = anchored_map(X_a, other, G_a, G_b)
-                moved_distortion = geodesic_distortion(D_a, G_b, moved, sources)
+                moved_distortion = distortion_ab(moved)
                 if moved_distortion < distortion:
                     fit, anchored, about, distortion, search = other, moved, moved_about, moved_distortion, "positions"
-        before = geodesic_distortion(D_a, G_b, p2p_ab, sources)
+        before = distortion_ab(p2p_ab)
         turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
         used = distortion < ANCHORED_DISTORTION * before and (turned is None or turned < ANCHORED_ORIENTATION)
         spread = 0
@@ -694,14 +692,13 @@ def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
 
 
 def map_distortions(shape_a, shape_b, maps, sources: int = SOURCES, partial: bool = False) -> list[float]:
-    """Each map p2p_ab's (cleaned vertices) geodesic distortion (anchors.geodesic_distortion),
-    from the same `sources` farthest points of A: two full shapes each in its own unit-area
-    frame, a partial A in B's (file_frame_of)."""
+    """Each map p2p_ab's (cleaned vertices) geodesic distortion (anchors.distortion_of), from the
+    same `sources` farthest points of A: two full shapes each in its own unit-area frame, a
+    partial A in B's (file_frame_of)."""
     X_a = file_frame_of(shape_a, shape_b) if partial else shape_a.vertices.astype(np.float64)
     G_a, G_b = edge_graph(X_a, shape_a.faces), edge_graph(shape_b.vertices.astype(np.float64), shape_b.faces)
-    src = axiomatic.farthest_points(X_a, sources, seed=1)
-    D_a = dijkstra(G_a, indices=src)
-    return [geodesic_distortion(D_a, G_b, np.asarray(p2p), src) for p2p in maps]
+    distortion_ab = distortion_of(X_a, G_a, G_b, sources)
+    return [distortion_ab(p2p) for p2p in maps]
 
 
 def looks_partial(mesh_a, area_ratio: float) -> bool:
