@@ -13,10 +13,10 @@ then given each final step below and the mean geodesic error x100 of its map A -
                  ships); eps E: the plan's entropy scale instead of maps.SINKHORN_EPS
     ground truth the plan of the least-squares C_ba of the true correspondence (a bound)
 
-    python bench/zoomout_final.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
-    python bench/zoomout_final.py --part 1/2 ...   # every 2nd pair from the 1st; --table joins the parts
+    python experiments/zoomout_final.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
+    python experiments/zoomout_final.py --part 1/2 ...   # every 2nd pair from the 1st; --table joins the parts
 
-Results: bench/results/zoomout_final.json ({pair: {step: error, "seconds " + step: seconds}}).
+Results: experiments/results/zoomout_final.json ({pair: {step: error, "seconds " + step: seconds}}).
 """
 from __future__ import annotations
 
@@ -29,7 +29,9 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, _write_json, val_pairs  # noqa: E402
@@ -127,7 +129,7 @@ def main():
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--part", default="1/1", help="I/N: every N-th pair from the I-th (1-based)")
     ap.add_argument("--table", action="store_true", help="print the table of the stored results only")
-    ap.add_argument("--out", default=RESULTS, help="results file [bench/results/zoomout_final.json]")
+    ap.add_argument("--out", default=RESULTS, help="results file [experiments/results/zoomout_final.json]")
     args = ap.parse_args()
     if not os.path.isdir(args.data):
         sys.exit(f"no data at {args.data} (set --data or FMATCH_DATA)")

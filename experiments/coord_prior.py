@@ -1,10 +1,10 @@
 """The coordinate prior's weight on validation pairs of training shapes: the error of the map
 (no TTA) for each --coord-weight, per pair.
 
-    python bench/coord_prior.py [--data DIR] [--groups smal_heldout:runs/smal24.best.pt,smal_train:smal]
-        [--weights 0,0.5,1,1.5,2,4,8] [--part I/N] [--out bench/results/coord_prior.json]
+    python experiments/coord_prior.py [--data DIR] [--groups smal_heldout:runs/smal24.best.pt,smal_train:smal]
+        [--weights 0,0.5,1,1.5,2,4,8] [--part I/N] [--out experiments/results/coord_prior.json]
 
-A group is PAIRS:MODEL as in bench/validate_tta.py: bench/val_pairs/PAIRS.txt matched with MODEL
+A group is PAIRS:MODEL as in experiments/validate_tta.py: bench/val_pairs/PAIRS.txt matched with MODEL
 (a shipped model's name or a checkpoint; a coordinate-input one, as the prior is for those).
 Features are computed once per pair, in the frames the model chooses; each weight then makes
 the map with the default refinement (match.network_p2p). --part I/N takes every N-th pair (one
@@ -20,7 +20,9 @@ import sys
 import warnings
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
@@ -92,7 +94,7 @@ def main():
         pairs_name, model = group.split(":")
         matcher = Matcher(model, tta=0)
         rows = []
-        pairs = shard(val_pairs(args.data, os.path.join(HERE, "val_pairs", pairs_name + ".txt")), args.part)
+        pairs = shard(val_pairs(args.data, os.path.join(BENCH, "val_pairs", pairs_name + ".txt")), args.part)
         for n, (a, b, ga, gb) in enumerate(pairs):
             if b not in geo:
                 mb = load_mesh(b)

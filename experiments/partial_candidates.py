@@ -1,10 +1,10 @@
 """The maps a partial A could be given, each with its error and the residuals a rule can read.
 
-    python bench/partial_candidates.py [--data DIR] [--sets faust,smal] [--pairs 6] [--min-area 0.2]
+    python experiments/partial_candidates.py [--data DIR] [--sets faust,smal] [--pairs 6] [--min-area 0.2]
         [--target other|same|subject] [--rotate] [--part I/N] [--out FILE]
-    python bench/partial_candidates.py --replay FILE [FILE ...]
+    python experiments/partial_candidates.py --replay FILE [FILE ...]
 
-    python bench/partial_candidates.py --target subject --sets faust --truth --part 1/2  # and 2/2, then --replay
+    python experiments/partial_candidates.py --target subject --sets faust --truth --part 1/2  # and 2/2, then --replay
 
 For each validation part of bench/partial_val.py (parts of training shapes), the default matcher
 runs as shipped (no TTA) and, besides its answer, these maps of the part are recorded: the
@@ -26,7 +26,9 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from partial_val import partial_pairs  # noqa: E402

@@ -1,15 +1,15 @@
 """The deformation refinement's stages on validation pairs of training shapes: the mean geodesic
 error (x100) of each schedule, no TTA, the coordinate prior on (as `fmatch match`).
 
-    python bench/deform_stages.py [--data DIR] [--groups smal_train:smal,smal_train_check:smal]
+    python experiments/deform_stages.py [--data DIR] [--groups smal_train:smal,smal_train_check:smal]
         [--schedules "off;20/64,60/128,200/256;..."] [--part I/N] [--out FILE]
-    python bench/deform_stages.py --summary A.json B.json ...
+    python experiments/deform_stages.py --summary A.json B.json ...
 
 A group is PAIRS:MODEL, bench/val_pairs/PAIRS.txt matched with MODEL (a shipped model's name or
 a checkpoint). A schedule is "off" or stages m/w separated by commas: the displacement low-passed
 to m eigenfunctions, then the refinement run with coordinate weight w (match.network_p2p). Each
 pair's features are computed once and every schedule maps from them. --part I/N takes every N-th
-pair (one process each, each with its own --out). Writes bench/results/deform_stages.json
+pair (one process each, each with its own --out). Writes experiments/results/deform_stages.json
 (per pair errors and seconds) and prints each schedule's mean per group (docs/pose.md quotes it).
 """
 from __future__ import annotations
@@ -23,7 +23,9 @@ import time
 import warnings
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, cpu_name, ground_truth, val_pairs  # noqa: E402
@@ -50,7 +52,7 @@ def measure(group: str, data: str, schedules: list[str], part: str | None) -> li
     from fmatch_cli.model_choice import choose_model
 
     pairs_name, model = group.split(":")
-    pairs = shard(val_pairs(data, os.path.join(HERE, "val_pairs", pairs_name + ".txt")), part)
+    pairs = shard(val_pairs(data, os.path.join(BENCH, "val_pairs", pairs_name + ".txt")), part)
     matcher = Matcher(model=model, tta=0)
     rows = []
     for a, b, ga, gb in pairs:

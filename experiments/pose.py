@@ -1,7 +1,7 @@
 """Canonical pose of a coordinate-input model: does the frame chosen by the pair loss find the
 upright frame, and does the map depend on the files' axes?
 
-    FMATCH_DATA=... python bench/pose.py --model runs/smal_xyz.pt [--pairs bench/val_pairs/smal_train.txt]
+    FMATCH_DATA=... python experiments/pose.py --model runs/smal_xyz.pt [--pairs bench/val_pairs/smal_train.txt]
         [--rotated]
 
 For each pair (no TTA): the error with both shapes in their upright training frames
@@ -9,7 +9,7 @@ For each pair (no TTA): the error with both shapes in their upright training fra
 (the default path, model_choice.pair_poses), whether the chosen frames have the upright ones'
 up,
 and with --rotated the error of `fmatch match` on copies of both shapes rotated, scaled and
-moved at random. Results go to bench/results/pose.json; a table is printed.
+moved at random. Results go to experiments/results/pose.json; a table is printed.
 """
 from __future__ import annotations
 
@@ -23,7 +23,9 @@ import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import cpu_name, ground_truth, val_pairs  # noqa: E402
@@ -47,7 +49,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
     ap.add_argument("--model", required=True)
-    ap.add_argument("--pairs", default=os.path.join(HERE, "val_pairs", "smal_train.txt"))
+    ap.add_argument("--pairs", default=os.path.join(BENCH, "val_pairs", "smal_train.txt"))
     ap.add_argument("--rotated", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()

@@ -1,6 +1,6 @@
 """The inference defaults re-checked on validation pairs of training shapes (docs/defaults.md).
 
-    python bench/validate_defaults.py [--data DIR] [--groups faust_train:faust,smal_train:smal]
+    python experiments/validate_defaults.py [--data DIR] [--groups faust_train:faust,smal_train:smal]
         [--sections refine,partial]
 
 refine: every pair's network features (no TTA) are computed once; the map is then made with the
@@ -11,7 +11,7 @@ partial: FAUST_r training shapes cut by planes (the larger side kept, its larges
 piece) into parts of several area fractions, each matched to another training shape treated as
 partial and as full; and the area ratios of all full pairs of training shapes (different sizes of
 people), which the 90% rule must not take for parts.
-Writes bench/results/defaults_validation.json and prints the tables.
+Writes experiments/results/defaults_validation.json and prints the tables.
 """
 from __future__ import annotations
 
@@ -24,7 +24,9 @@ import tempfile
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
@@ -69,7 +71,7 @@ def refine_section(data, groups):
         pairs_name, model = group.split(":")
         matcher, geo = Matcher(model, tta=0), {}
         errs = {name: [] for name in SETTINGS}
-        for n, (a, b, ga, gb) in enumerate(val_pairs(data, os.path.join(HERE, "val_pairs", pairs_name + ".txt"))):
+        for n, (a, b, ga, gb) in enumerate(val_pairs(data, os.path.join(BENCH, "val_pairs", pairs_name + ".txt"))):
             mesh_a, ops_a = matcher._shape(a)
             mesh_b, ops_b = matcher._shape(b)
             gta, gtb = ground_truth(load_mesh(a), b, ga, gb)

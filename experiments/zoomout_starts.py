@@ -6,10 +6,10 @@ nearest-neighbour map's residuals, confidence and mean geodesic error x100 are r
 axiomatic.start_score picks (as match_shapes does) or the confidence picks, and the seconds the
 family costs per pair.
 
-    python bench/zoomout_starts.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
-    python bench/zoomout_starts.py --part 1/2 ...   # every 2nd pair from the 1st; --table joins the parts
+    python experiments/zoomout_starts.py bench/val_pairs/faust_zoomout.txt bench/val_pairs/faust_zoomout_check.txt
+    python experiments/zoomout_starts.py --part 1/2 ...   # every 2nd pair from the 1st; --table joins the parts
 
-Results: bench/results/zoomout_starts.json ({file: {pair: {start: error, confidence, residuals, seconds}}}).
+Results: experiments/results/zoomout_starts.json ({file: {pair: {start: error, confidence, residuals, seconds}}}).
 """
 from __future__ import annotations
 
@@ -22,7 +22,9 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, val_pairs  # noqa: E402

@@ -1,7 +1,7 @@
 """TTA on validation pairs of training shapes: the loss of every step and the error at chosen
 steps, per pair, for each scope; the data the adaptive rule's thresholds are chosen from.
 
-    python bench/validate_tta.py [--data DIR] [--groups faust_train:faust,smal_train:faust,smal_train:smal]
+    python experiments/validate_tta.py [--data DIR] [--groups faust_train:faust,smal_train:faust,smal_train:smal]
         [--scopes last,head] [--steps 60] [--eval-at 0,5,10,20,30,45,60]
 
 A group is PAIRS:MODEL: bench/val_pairs/PAIRS.txt (its dataset from the name's prefix) matched
@@ -10,7 +10,7 @@ optional learning rate (all@3e-4; default 1e-3). For each pair and scope the mod
 --steps steps from the trained weights; at each --eval-at step the map is made with the default
 refinement and its mean geodesic error (x100) recorded. --part I/N takes every N-th pair (one
 process each, each with its own --out); --summary A.json B.json ... prints the replayed rule
-on their curves put together. Writes bench/results/tta_validation.json (curves, and a summary of
+on their curves put together. Writes experiments/results/tta_validation.json (curves, and a summary of
 the adaptive rule replayed on them) and prints the summary (docs/tta.md quotes it).
 """
 from __future__ import annotations
@@ -25,7 +25,9 @@ import time
 import warnings
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH = os.path.join(HERE, "..", "bench")  # bench/accuracy.py's helpers, bench/val_pairs
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, BENCH)
 sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
@@ -190,7 +192,7 @@ def main():
             pairs_name, model = group.split(":")
             if model not in matchers:
                 matchers[model] = Matcher(model, tta=0)
-            pairs = shard(val_pairs(args.data, os.path.join(HERE, "val_pairs", pairs_name + ".txt")), args.part)
+            pairs = shard(val_pairs(args.data, os.path.join(BENCH, "val_pairs", pairs_name + ".txt")), args.part)
             curves = []
             for n, (a, b, ga, gb) in enumerate(pairs):
                 if b not in geo:
