@@ -34,7 +34,6 @@ from fmatch_cli.mesh import load_mesh  # noqa: E402
 PAPER = {"faust": 1.5, "smal": 3.6, "shrec_cuts": 2.3, "shrec_holes": 6.9}
 PAPER_ZOOMOUT = {"faust": 6.1, "smal": 38.4}
 ZOOMOUT_ROW = "fmatch --method zoomout (no training)"
-RETIRED_ROWS = ("zoomout baseline (WKS + ZoomOut)",)  # replaced by ZOOMOUT_ROW
 
 
 def dataset_pairs(data, name):
@@ -143,6 +142,17 @@ def subset(pairs, m):
     return [pairs[i] for i in idx]
 
 
+def git_commit() -> str | None:
+    """The repository's HEAD commit (short), recorded with each measured row; None outside a clone."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "-C", HERE, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return None
+    return out.stdout.strip() or None
+
+
 def cpu_name() -> str:
     """The CPU model from /proc/cpuinfo where there is one, with the architecture."""
     try:
@@ -162,20 +172,21 @@ def write_markdown(results):
     measured = [r["command"] for rows in results.values() for r in rows.values() if "quoted" not in r]
     lines += [f"    {c}" for c in dict.fromkeys(measured)]
     lines += ["",
-             "Seconds are wall time with one torch thread on the CPU in the row's last column, often",
-             "a machine shared with other jobs: compare them within one CPU only.", "",
+             "Seconds are wall time with one torch thread on the row's CPU, often a machine shared with",
+             "other jobs: compare them within one CPU only. Each row measured the code of the commit named",
+             "in its last column.", "",
              "The Spearman column is the rank correlation between each pair's confidence and its error",
              "(negative: lower confidence, larger error; docs/confidence.md).", "",
-             "| dataset | method | pairs | error x100 | AUC | s / pair | Spearman | CPU |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| dataset | method | pairs | error x100 | AUC | s / pair | Spearman | CPU | commit |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for ds, rows in results.items():
         for method, r in sorted(rows.items(), key=lambda kv: "quoted" in kv[1]):  # measured rows first
             if "quoted" in r:
-                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - | - | - |")
+                lines.append(f"| {ds} | {method} | - | {r['quoted']} (quoted, not measured) | - | - | - | - | - |")
             else:
                 sp = "-" if r.get("spearman") is None else f"{r['spearman']:.2f}"
                 lines.append(f"| {ds} | {method} | {r['pairs']} | {r['error']:.2f} | {r['auc']:.3f} | "
-                             f"{r['median_seconds']:.2f} | {sp} | {r.get('cpu', '-')} |")
+                             f"{r['median_seconds']:.2f} | {sp} | {r.get('cpu', '-')} | {r.get('commit') or '-'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -210,7 +221,8 @@ def merge_parts(results) -> dict:
             total = sum(p["pairs"] for p in parts.values())
             row = dict(parts[1], pairs=total, command=parts[1]["command"].replace(f" --zoomout-part 1/{n}", "")
                        .replace(f" --tta-part 1/{n}", "").replace(f" --network-part 1/{n}", ""))
-            for key in ("per_pair", "per_pair_tta_steps", "per_pair_tta_loss_first", "seconds", "confidence", "residuals"):
+            for key in ("per_pair", "per_pair_tta_steps", "per_pair_tta_loss_first", "per_pair_tta_distortions",
+                        "per_pair_tta_kept", "seconds", "confidence", "residuals"):
                 if key in row:
                     row[key] = [None] * total
                     for i, p in parts.items():
@@ -250,9 +262,6 @@ def _store(res_path, ds, rows) -> dict:
         with open(res_path) as fh:
             results = json.load(fh)
     results.setdefault(ds, {}).update(rows)
-    if ZOOMOUT_ROW in rows:
-        for name in RETIRED_ROWS:
-            results[ds].pop(name, None)
     _write_json(res_path, results)
     return results
 
@@ -302,7 +311,9 @@ def main():
     ap.add_argument("--zoomout-pairs", type=int, default=10 ** 9)
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--no-markdown", action="store_true")
-    ap.add_argument("--markdown-only", action="store_true", help="rewrite the table from accuracy.json")
+    ap.add_argument("--markdown-only", action="store_true",
+                    help="rewrite the Accuracy section of BENCHMARKS.md from accuracy.json; nothing is measured "
+                         "(no data needed)")
     ap.add_argument("--model", default=None,
                     help="shipped model name or checkpoint for every dataset [default: smal for SMAL_r when "
                          "installed, else faust]")
@@ -331,6 +342,11 @@ def main():
                 results[ds][label] = row
         _write_json(res_path, results)
         return
+    if args.markdown_only:
+        with open(os.path.join(HERE, "results", "accuracy.json")) as fh:
+            results = json.load(fh)
+        replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Accuracy", write_markdown(results))
+        return
     args.tta = args.tta if args.tta == "auto" else int(args.tta)
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -341,7 +357,7 @@ def main():
     from fmatch_cli.cache import default_cache_dir
 
     cache = args.cache_dir or default_cache_dir()
-    methods = set(() if args.markdown_only else args.methods.split(","))
+    methods = set(args.methods.split(","))
     argv = sys.argv[1:]  # the command each row records; the cache folder does not change a result
     if "--cache-dir" in argv:
         i = argv.index("--cache-dir")
@@ -357,7 +373,8 @@ def main():
         names += ["shrec_cuts", "shrec_holes"] if ds == "shrec" else [ds]
     if args.val:
         names, args.tta_pairs, args.no_markdown = [os.path.splitext(os.path.basename(args.val))[0]], 10 ** 9, True
-    for ds in ([] if args.markdown_only else names):  # each measured row records its command
+    commit = git_commit()
+    for ds in names:  # each measured row records its command and the commit it ran at
         pairs = subset(val_pairs(args.data, args.val) if args.val else dataset_pairs(args.data, ds), args.max_pairs)
         model = args.model or ("smal" if ds.startswith("smal") and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
@@ -365,7 +382,7 @@ def main():
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
             sub, label = part_of(pairs, f"fmatch ({model} model), no TTA", args.network_part)
-            rows[label] = dict(run(Matcher(model, tta=0, cache_dir=cache), sub, "no TTA"), command=cmd)
+            rows[label] = dict(run(Matcher(model, tta=0, cache_dir=cache), sub, "no TTA"), command=cmd, commit=commit)
         if "tta" in methods and args.tta != 0 and args.tta_pairs > 0:
             sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
             policy = tta_policy(args.tta_policy)
@@ -373,11 +390,13 @@ def main():
                 label += f" ({args.tta_policy})"
             sub, label = part_of(sub, label, args.tta_part)
             rows[label] = dict(
-                run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd)
+                run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd,
+                commit=commit)
         if "zoomout" in methods and args.zoomout_pairs > 0:
             sub, label = subset(pairs, args.zoomout_pairs), ZOOMOUT_ROW
             sub, label = part_of(sub, label, args.zoomout_part)
-            rows[label] = dict(run(Matcher(method="zoomout", cache_dir=cache), sub, "zoomout"), command=cmd)
+            rows[label] = dict(run(Matcher(method="zoomout", cache_dir=cache), sub, "zoomout"), command=cmd,
+                               commit=commit)
         if ds in PAPER and not args.val:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
         if ds in PAPER_ZOOMOUT and not args.val:

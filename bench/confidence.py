@@ -2,6 +2,7 @@
 
     python bench/confidence.py --split val  [--pairs 16]   # validation pairs of training shapes: fit
     python bench/confidence.py --split test [--pairs 0]    # test pairs: Spearman rows (0: all pairs)
+    python bench/confidence.py --split test --markdown-only  # the section from confidence.json, nothing measured
 
 Groups: FAUST_r with the FAUST model; SMAL_r with the FAUST model and with the SMAL model (good,
 poor and wrong maps); each pair matched without TTA (--tta) by the shipped default otherwise.
@@ -25,7 +26,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 
-from accuracy import cpu_name, dataset_pairs, replace_section, run, subset  # noqa: E402
+from accuracy import dataset_pairs, git_commit, replace_section, run, subset  # noqa: E402
 from fmatch_cli import confidence  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
 
@@ -88,8 +89,13 @@ def main():
     ap.add_argument("--groups", default=",".join(f"{d}:{m}" for d, m in GROUPS))
     ap.add_argument("--fit-only", action="store_true", help="val: refit from confidence_val.json")
     ap.add_argument("--no-markdown", action="store_true")
-    ap.add_argument("--markdown-only", action="store_true", help="test: rewrite the section from confidence.json")
+    ap.add_argument("--markdown-only", action="store_true",
+                    help="rewrite the Confidence section of BENCHMARKS.md from confidence.json; nothing is measured")
     args = ap.parse_args()
+    if args.markdown_only:  # nothing is measured: no data needed
+        with open(os.path.join(HERE, "results", "confidence.json")) as fh:
+            replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Confidence", markdown(json.load(fh)))
+        return
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     import torch
@@ -100,7 +106,7 @@ def main():
     out = os.path.join(HERE, "results", "confidence_val.json" if args.split == "val" else "confidence.json")
     results = json.load(open(out)) if os.path.exists(out) else {}
     cmd = "python bench/confidence.py " + " ".join(sys.argv[1:])
-    for group in ([] if args.fit_only or args.markdown_only else args.groups.split(",")):
+    for group in ([] if args.fit_only else args.groups.split(",")):
         ds, model = group.split(":")
         method = "zoomout" if model == "zoomout" else "network"
         if args.split == "val":
@@ -113,6 +119,7 @@ def main():
         r = run(matcher, pairs, group)
         row = dict(dataset=ds, model=model, tta=args.tta, pairs=r["pairs"], error=r["per_pair"],
                    confidence=r["confidence"], residuals=r["residuals"], spearman=r["spearman"], command=cmd,
+                   cpu=r["cpu"], commit=git_commit(),
                    per_residual={n: spearman([x[n] if x[n] is not None else np.nan for x in r["residuals"]],
                                              r["per_pair"]) for n in confidence.WEIGHTS})
         results[group] = row
@@ -144,10 +151,12 @@ def markdown(results) -> str:
              f"(confidence below {confidence.LOW_CONFIDENCE}) flags among the good (error < {confidence.GOOD_ERROR}) and",
              "the bad maps. Each row is an evenly spaced subset of a test set's pairs (FAUST_r 190, SMAL_r",
              "136), matched by the network without TTA; the weights and threshold were fixed before, on",
-             "validation pairs of training shapes (docs/confidence.md). The `--method zoomout` maps of all",
-             "test pairs are ranked in the Accuracy table's Spearman column. Measured by:", ""]
+             "validation pairs of training shapes (docs/confidence.md). The Accuracy table's Spearman column",
+             "ranks the maps of its rows the same way, over all their pairs. Measured by:", ""]
     lines += [f"    {c}" for c in dict.fromkeys(r["command"] for r in results.values())]
-    lines += ["", f"Machine: {cpu_name()}.", "",
+    machines = dict.fromkeys(r.get("cpu", "CPU not recorded") + (f", commit {r['commit']}" if r.get("commit") else "")
+                             for r in results.values())
+    lines += ["", f"Machine: {'; '.join(machines)}.", "",
               "| dataset | model | TTA | pairs | mean error | Spearman | warned: good maps | warned: bad maps |",
               "|---|---|---|---|---|---|---|---|"]
     for r in results.values():

@@ -27,7 +27,9 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
+sys.path.insert(0, HERE)
 
+from accuracy import git_commit  # noqa: E402
 from fmatch_cli.coverage import FACTOR, coverage_mask, region_iou, vertex_areas  # noqa: E402
 from fmatch_cli.evaluate import raw_triangles  # noqa: E402
 from fmatch_cli.io_maps import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
@@ -120,12 +122,13 @@ def main():
         factors = [float(x) for x in args.factors.split(",")]
         with tempfile.TemporaryDirectory() as work:
             iou = measure(matcher, faust_cut_pairs(args.data, args.pairs, work), factors, "val")
-        results["validation (cut FAUST_r training shapes)"] = dict(pairs=args.pairs, iou=iou, command=cmd)
+        results["validation (cut FAUST_r training shapes)"] = dict(pairs=args.pairs, iou=iou, command=cmd,
+                                                                   commit=git_commit())
     if args.test:
         for kind in ("cuts", "holes"):
             pairs = shrec_pairs(args.data, kind)
             results[f"SHREC'16 {kind}"] = dict(pairs=len(pairs), iou=measure(matcher, pairs, [FACTOR], kind),
-                                               command=cmd)
+                                               command=cmd, commit=git_commit())
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     with open(res_path + ".tmp", "w") as fh:
         json.dump(results, fh, indent=1)

@@ -24,7 +24,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
-from accuracy import dataset_pairs, subset  # noqa: E402
+from accuracy import cpu_name, dataset_pairs, git_commit, subset  # noqa: E402
 from fmatch_cli.losses import partial_diag  # noqa: E402
 from fmatch_cli.match import Matcher, looks_partial  # noqa: E402
 
@@ -98,7 +98,7 @@ def main():
             count = collections.Counter(
                 ("human " if any(h in r["a"] for h in HUMANS) else "other ") + r["chosen"] for r in rows)
         results[label] = dict(pairs=len(rows), chosen=dict(count), median_seconds=float(np.median(
-            [r["seconds"] for r in rows])), command=cmd, per_pair=rows)
+            [r["seconds"] for r in rows])), command=cmd, cpu=cpu_name(), commit=git_commit(), per_pair=rows)
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     with open(res_path + ".tmp", "w") as fh:
         json.dump(results, fh, indent=1)

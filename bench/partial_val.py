@@ -25,6 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
+from accuracy import cpu_name, git_commit  # noqa: E402
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.io_maps import read_vertex_list  # noqa: E402
@@ -223,7 +224,8 @@ def main():
     out = os.path.join(HERE, "results", "partial_val.json")
     old = json.load(open(out)) if os.path.exists(out) else {}
     old[label] = dict(summary=summary, errors={k: [round(e, 3) for e in v] for k, v in results.items()},
-                      rigid=rigid, seconds=seconds)
+                      rigid=rigid, seconds=seconds, cpu=cpu_name(), commit=git_commit(),
+                      command="python bench/partial_val.py " + " ".join(sys.argv[1:]))
     tmp = out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(old, fh, indent=1)

@@ -1,6 +1,7 @@
 """Speed benchmark: preprocessing, match without / with TTA, and a training step, by mesh size.
 
-    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta 15,30] [--train-steps 3]
+    python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta auto,30] [--train-steps 3]
+    python bench/speed.py --markdown-only   # rewrite the Speed section of BENCHMARKS.md from speed.json
 
 Meshes: ~5k is FAUST_r tr_reg_080 -> 085 (or the 3k CC0 examples without the data); ~50k and
 ~200k are the CC0 MakeHuman body (examples/meshes/full, 13k vertices) midpoint-subdivided once and twice, rest -> run pose. Each measurement runs the real
@@ -132,7 +133,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5k,50k,200k")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--tta", default="15,30", help="TTA step counts or auto, comma-separated (one column each)")
+    ap.add_argument("--tta", default="auto,30", help="TTA step counts or auto, comma-separated (one column each)")
     ap.add_argument("--train-steps", type=int, default=3, help="timed training steps per size (0: skip)")
     ap.add_argument("--train-max-vertices", type=int, default=60000,
                     help="no training step above this size (its autograd memory grows ~150 KB per vertex: "
@@ -194,9 +195,10 @@ def main():
             row["vertices"] = n_vertices
             row["command"] = command
             sys.path.insert(0, HERE)
-            from accuracy import cpu_name
+            from accuracy import cpu_name, git_commit
 
             row["cpu"] = cpu_name()
+            row["commit"] = git_commit()
             results[size] = row
             print(size, json.dumps(row), flush=True)
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
@@ -209,7 +211,7 @@ def write_markdown(results):
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
              "(model load included), peak resident memory, one torch thread. Each row's command and CPU are "
              "listed below the table; compare rows of one CPU only.", ""]
-    skip = ("vertices", "command", "note", "cpu")
+    skip = ("vertices", "command", "note", "cpu", "commit")
     keys = list(dict.fromkeys(k for row in results.values() for k in row if k not in skip))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
     lines.append("|---|---|" + "---|" * len(keys))
@@ -218,7 +220,8 @@ def write_markdown(results):
         lines.append(f"| {size} | {row['vertices']} | " + " | ".join(cells) + " |")
     lines.append("")
     for size, row in results.items():
-        lines.append(f"- {size} ({row.get('cpu', 'CPU not recorded')}): `{row['command']}`"
+        at = f", commit {row['commit']}" if row.get("commit") else ""
+        lines.append(f"- {size} ({row.get('cpu', 'CPU not recorded')}{at}): `{row['command']}`"
                      + (f"; {row['note']}" if row.get("note") else ""))
     from accuracy import replace_section
 
