@@ -6,10 +6,12 @@ import unittest
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from fmatch_cli.anchors import (SAMPLES, SOURCES, anchored_map, by_distances, consistent_points, distortion_of,
+
+from fmatch_cli.anchors import (anchored_map, by_distances, consistent_points, distortion_of,
                                 edge_graph, geodesic_distortion, placed_piece, sample_count, spread_map)
 from fmatch_cli.axiomatic import farthest_points
 from fmatch_cli.rigid import map_starts, register_part, turn_starts
+from fmatch_cli.settings import DEFAULTS
 
 
 def bumpy_tube(nx=48, nt=20, length=4.0):
@@ -108,8 +110,8 @@ class TestAnchoredMap(unittest.TestCase):
         self.assertEqual(off[agree].sum(), 0)
 
     def test_fewer_points_are_tested_on_large_shapes(self):
-        self.assertEqual(sample_count(9400, 10000), SAMPLES)  # SHREC'16's largest pair
-        self.assertLess(sample_count(50_000, 50_000), SAMPLES)
+        self.assertEqual(sample_count(9400, 10000), DEFAULTS.partial.consistency_samples)  # SHREC'16's largest pair
+        self.assertLess(sample_count(50_000, 50_000), DEFAULTS.partial.consistency_samples)
         self.assertEqual(sample_count(100_000, 200_000), 0)  # too large: the second pass is skipped
 
     def test_distortion_is_small_for_the_map_and_large_for_a_shuffle(self):
@@ -121,7 +123,7 @@ class TestAnchoredMap(unittest.TestCase):
         self.assertGreater(shuffled, 0.5)
 
     def test_distortion_of_reads_every_map_from_the_same_sources(self):
-        sources = farthest_points(self.v_a, SOURCES, seed=1)
+        sources = farthest_points(self.v_a, DEFAULTS.partial.distortion_sources, seed=1)
         D_a = dijkstra(self.G_a, indices=sources)
         distortion_ab = distortion_of(self.v_a, self.G_a, self.G_b)
         for p2p in (np.arange(len(self.v_a)), np.random.default_rng(1).permutation(len(self.v_a))):

@@ -8,6 +8,7 @@ import torch
 from fmatch_cli import axiomatic
 from fmatch_cli.maps import laplacian_fmap, zoomout
 from fmatch_cli.nn.diffusion_net import ShapeOps
+from fmatch_cli.settings import DEFAULTS
 
 torch.set_num_threads(1)
 
@@ -101,7 +102,7 @@ def test_orientation_term_is_what_separates_left_from_right(humans):
     terms hardly tell them apart (WKS is intrinsic), the orientation term does."""
     a, b = humans
     s_a, s_b = axiomatic.spectral_data(a), axiomatic.spectral_data(b)
-    k0 = axiomatic.K0
+    k0 = DEFAULTS.axiomatic.k0
     mirror = mirror_map(a)
     ops = [axiomatic._operators(s, axiomatic.descriptors(s), k0, True) for s in (s_a, s_b)]
     (D_a, X_a, O_a), (D_b, X_b, O_b) = ops

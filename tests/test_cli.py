@@ -40,7 +40,7 @@ def test_shared_options_only_where_the_command_uses_them():
                                     ("--no-deform",)])
 def test_zoomout_refuses_the_network_options(option, tmp_path):
     code, _, err = run_cli("match", "a.off", "b.off", "-o", str(tmp_path / "m.txt"), "--method", "zoomout", *option)
-    assert code == 2 and option[0].replace("--no-", "--") in err and "zoomout" in err
+    assert code == 2 and option[0] in err and "zoomout" in err
 
 
 def test_train_defaults_reproduce_the_shipped_recipe():
@@ -215,3 +215,52 @@ def test_documented_commands_use_real_options():
                     assert not known[o], f"{os.path.basename(page)}: fmatch {name} {o} is a deprecated name"
                 checked += 1
     assert checked > 10
+
+
+def test_print_config_shows_the_effective_settings(tmp_path):
+    """--print-config prints the defaults as TOML, with --config and --set applied (--set last),
+    and that output read back as --config gives the same settings."""
+    import tomllib
+
+    from fmatch_cli.settings import DEFAULTS
+
+    code, out, _ = run_cli("match", "--print-config")
+    assert code == 0 and tomllib.loads(out)["refine"]["start"] == DEFAULTS.refine.start
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[refine]\nstart = 20\nstep = 60\n[tta]\nconfident = 0.7\n")
+    code, out, _ = run_cli("match", "--config", str(cfg), "--set", "refine.step=40", "--print-config")
+    tree = tomllib.loads(out)
+    assert code == 0 and (tree["refine"]["start"], tree["refine"]["step"], tree["tta"]["confident"]) == (20, 40, 0.7)
+    again = tmp_path / "again.toml"
+    again.write_text(out)
+    assert run_cli("match", "--config", str(again), "--print-config")[1] == out
+
+
+@pytest.mark.parametrize("args, words", [
+    (("--set", "refine.nope=1"), "unknown setting 'refine.nope'"),
+    (("--set", "refine.start=many"), "refine.start"),
+    (("--set", "refine.start"), "SECTION.KEY=VALUE"),
+    (("--set", "tta.scope=all"), "tta.scope"),                      # a fixed --tta N's scope, under auto
+    (("--tta", "5", "--set", "tta.confident=0.7"), "tta.confident"),  # the auto rule's, under a fixed N
+    (("--set", "partial.rigid=false", "--set", "partial.anchored=true"), "partial.anchored"),
+    (("--set", "refine.both_ways=false", "--set", "refine.transport=true"), "refine.transport"),
+    (("--model", "faust", "--set", "pose.coord_weight=2"), "pose.coord_weight"),  # a WKS model
+])
+def test_settings_that_cannot_take_effect_are_usage_errors(args, words, tmp_path):
+    code, _, err = run_cli("match", "a.off", "b.off", "-o", str(tmp_path / "m.txt"), *args)  # before any reading
+    assert code == 2 and words in err and "Traceback" not in err, err
+
+
+def test_a_bad_config_file_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[refine\nstart = 1\n")
+    code, _, err = run_cli("match", "--config", str(bad), "--print-config")
+    assert code == 3 and "not valid TOML" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("match", "--config", str(tmp_path / "missing.toml"), "--print-config")
+    assert code != 0 and "missing.toml" in err and "Traceback" not in err
+
+
+def test_an_old_expert_flag_still_works_and_says_its_setting(tmp_path):
+    code, out, err = run_cli("match", "--refine", "20", "--one-way", "--print-config")
+    assert code == 0 and "--set refine.start=20" in err and "--set refine.both_ways=false" in err
+    assert "start = 20" in out and "both_ways = false" in out

@@ -52,7 +52,7 @@ def test_deformation_refinement_sharpens_a_vague_map_of_a_bent_shape(tmp_path):
     along it and searching with the coordinates weighing more sharpens it. Off for a model
     without the coordinate prior (coord_weight 0)."""
     from fmatch_cli.evaluate import geodesic_errors
-    from fmatch_cli.match import network_p2p
+    from fmatch_cli.matching.network_map import network_p2p
 
     v, f = _ellipsoid()
     bent = v.copy()

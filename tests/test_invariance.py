@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from fmatch_cli.evaluate import geodesic_errors
-from fmatch_cli.match import Matcher
+from fmatch_cli.matching import Matcher
 from fmatch_cli.mesh import load_mesh
 from fmatch_cli.rigid import random_rotation
 

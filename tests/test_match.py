@@ -13,7 +13,8 @@ torch.set_num_threads(1)  # more threads than free cores spin-wait
 
 from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
-from fmatch_cli.match import Matcher  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.settings import DEFAULTS  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.rigid import random_rotation  # noqa: E402
 from fmatch_cli.train import Trainer  # noqa: E402
@@ -83,18 +84,20 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertTrue(res.info["sinkhorn"])
         self.assertEqual(res.p2p_ba.shape, (load_mesh(b).n_original,))
         self.assertFalse(m.match(a, b, partial=True).info["bijective"])
-        with mock.patch("fmatch_cli.match.MAX_TARGETS", 100):
-            self.assertFalse(m.match(a, b).info["bijective"])
-        one_way = Matcher(self.model, tta=0, cache_dir=self.cache, bijective=False).match(a, b, both=True)
+        small = Matcher(self.model, tta=0, cache_dir=self.cache, settings=DEFAULTS.replace(**{"refine.max_targets": 100}))
+        self.assertFalse(small.match(a, b).info["bijective"])
+        one_way = Matcher(self.model, tta=0, cache_dir=self.cache,
+                          settings=DEFAULTS.replace(**{"refine.both_ways": False})).match(a, b, both=True)
         self.assertFalse(one_way.info["bijective"])
         self.assertFalse(one_way.info["sinkhorn"])
         self.assertEqual(one_way.p2p_ba.shape, res.p2p_ba.shape)
-        nearest = Matcher(self.model, tta=0, cache_dir=self.cache, sinkhorn=False).match(a, b)
+        nearest = Matcher(self.model, tta=0, cache_dir=self.cache,
+                          settings=DEFAULTS.replace(**{"refine.transport": False})).match(a, b)
         self.assertTrue(nearest.info["bijective"])
         self.assertFalse(nearest.info["sinkhorn"])
 
     def test_partial_means_less_area_and_an_open_surface(self):
-        from fmatch_cli.match import looks_partial, mesh_area
+        from fmatch_cli.matching.partial import looks_partial, mesh_area
 
         closed = load_mesh(self.files[0])
         cut = trimesh.Trimesh(closed.vertices, closed.faces, process=False)
@@ -130,7 +133,7 @@ class TestMatchMechanics(unittest.TestCase):
         matched to the full mesh is a partial shape, all of them is not (by vertex count, the
         stand-in used before, neither was: 321 and 642 'area' against 12.6)."""
         from conftest import write_mesh
-        from fmatch_cli.match import mesh_area
+        from fmatch_cli.matching.partial import mesh_area
 
         closed = load_mesh(self.files[0])
         v = closed.vertices
@@ -204,7 +207,7 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertIn("pairs 1 and 2 would both write x__s1.txt", err)
         self.assertEqual(len(err.strip().splitlines()), 1)
         self.assertFalse(os.path.exists(out))
-        from fmatch_cli.match import batch_jobs
+        from fmatch_cli.matching.batch import batch_jobs
 
         jobs = batch_jobs([(self.files[1], self.files[2])] * 2, out)  # the same pair twice: matched once
         self.assertEqual(len(jobs), 1)
@@ -235,7 +238,7 @@ class TestMatchMechanics(unittest.TestCase):
 
         from fmatch_cli.checkpoint import load_model
         from fmatch_cli.losses import pair_loss, sample_shape
-        from fmatch_cli.match import _adam_step, test_time_adapt
+        from fmatch_cli.matching.tta import _adam_step, test_time_adapt
         from fmatch_cli.nn.diffusion_net import ShapeOps
         from fmatch_cli.preprocess import load_shape
 
@@ -261,7 +264,7 @@ class TestMatchMechanics(unittest.TestCase):
                 np.testing.assert_allclose(F.numpy(), fast.features(o).numpy(), rtol=1e-4, atol=1e-5)
 
     def test_tta_adam_matches_torch_adam(self):
-        from fmatch_cli.match import Adam
+        from fmatch_cli.matching.tta import Adam
 
         torch.manual_seed(0)
         w1 = torch.randn(5, 3, requires_grad=True)
@@ -315,7 +318,8 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertTrue(res.info["partial"] and res.info["rigid"]["used"])
         np.testing.assert_array_equal(res.p2p_ab, used)
         self.assertEqual(res.C_ba.shape, (30, 30))
-        off = Matcher(method="zoomout", cache_dir=self.cache, k=30, partial_rigid=None).match(part, full)
+        off = Matcher(method="zoomout", cache_dir=self.cache, k=30,
+                      settings=DEFAULTS.replace(**{"partial.rigid": False})).match(part, full)
         self.assertNotIn("rigid", off.info)
         self.assertLess((off.p2p_ab == used).mean(), 1.0)
 
@@ -389,7 +393,7 @@ class TestShippedModel(unittest.TestCase):
             part, used = turned_upper_half(REST, os.path.join(d, "upper.obj"))
             errs = {}
             for rigid in (None, 0):  # the defaults (adaptive TTA), then without the registration or TTA
-                opts = {} if rigid is None else dict(partial_rigid=rigid, tta=0)
+                opts = {} if rigid is None else dict(settings=DEFAULTS.replace(**{"partial.rigid": False}), tta=0)
                 res = Matcher(cache_dir=os.path.join(d, "c"), **opts).match(part, REST)
                 self.assertTrue(res.info["partial"])
                 errs[rigid] = geodesic_errors(v, f, res.p2p_ab, np.arange(len(used)), used).mean() * 100
@@ -422,7 +426,7 @@ class TestShippedModel(unittest.TestCase):
             trimesh.Trimesh(v_b, f, process=False).export(b)
             errs = {}
             for anchored in (True, False):
-                res = Matcher(cache_dir=os.path.join(d, "c"), partial_anchored=anchored,
+                res = Matcher(cache_dir=os.path.join(d, "c"), settings=DEFAULTS.replace(**{"partial.anchored": anchored}),
                               tta="auto" if anchored else 0).match(a, b)
                 self.assertTrue(res.info["partial"])
                 self.assertFalse(res.info["rigid"]["used"])
@@ -452,7 +456,7 @@ class TestShippedModel(unittest.TestCase):
         full search."""
         from fmatch_cli.checkpoint import load_model
         from fmatch_cli.maps import feature_p2p
-        from fmatch_cli.match import network_p2p
+        from fmatch_cli.matching.network_map import network_p2p
         from fmatch_cli.nn.diffusion_net import ShapeOps
         from fmatch_cli.preprocess import load_shape
 
@@ -531,7 +535,7 @@ def turned_upper_half(path, out):
 
 class TestBatchInternalError(unittest.TestCase):
     def test_an_unexpected_exception_fails_only_its_pair(self):
-        from fmatch_cli import match as M
+        from fmatch_cli.matching import batch as M
 
         class Boom:
             def match(self, a, b, both=False, partial=None):

@@ -4,7 +4,8 @@ import os
 import torch
 
 from fmatch_cli.checkpoint import PARTIAL_MODELS, installed_models, load_model
-from fmatch_cli.match import Matcher
+from fmatch_cli.matching import Matcher
+from fmatch_cli.settings import DEFAULTS
 from fmatch_cli.model_choice import choose_model, pair_losses
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.nn.model import FMatchModel
@@ -62,11 +63,11 @@ def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     keep = mesh.vertices[mesh.faces].mean(1)[:, 1] > mesh.vertices[:, 1].mean()  # the upper body
     part = str(tmp_path / "upper.obj")
     trimesh.Trimesh(mesh.vertices, mesh.faces[keep]).export(part)
-    matcher = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache"), refine=0)
+    matcher = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache"), settings=DEFAULTS.replace(**{"refine.start": 0}))
     res = matcher.match(part, os.path.join(EXAMPLES, "human_run01_3k.obj"))
     assert res.info["partial"] and set(res.info["model_losses"]) == set(PARTIAL_MODELS)
     assert res.info["model"] == min(res.info["model_losses"], key=res.info["model_losses"].get)
     res = matcher.match(full, os.path.join(EXAMPLES, "human_run01_3k.obj"))
     assert not res.info["partial"] and set(res.info["model_losses"]) == {"faust", "smal"}
-    assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(
+    assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache"), settings=DEFAULTS.replace(**{"refine.start": 0})).match(
         part, full).info["model"] == "smal"  # a named model is used for a partial A too

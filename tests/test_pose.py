@@ -8,7 +8,11 @@ import numpy as np
 import torch
 
 from fmatch_cli.checkpoint import save_checkpoint
-from fmatch_cli.match import DEFAULT_DEFORM, Matcher
+from fmatch_cli.matching import Matcher
+from fmatch_cli.settings import DEFAULTS
+
+DEFAULT_DEFORM = DEFAULTS.pose.deform_stages
+R0 = DEFAULTS.replace(**{"refine.start": 0})  # no refinement: faster
 from fmatch_cli.mesh import load_mesh
 from fmatch_cli.nn.diffusion_net import random_pose_jitter
 from fmatch_cli.nn.model import FMatchModel
@@ -149,27 +153,27 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     rot_a, rot_b = tmp_path / "a.obj", tmp_path / "b.obj"
     write_mesh(rot_a, mesh_a.vertices @ random_rotation(rng).T * 2.0 + 1.0, mesh_a.faces)
     write_mesh(rot_b, mesh_b.vertices @ random_rotation(rng).T * 0.5 - 3.0, mesh_b.faces)
-    matcher = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0)
+    matcher = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), settings=R0)
     plain, rotated = matcher.match(a, b), matcher.match(str(rot_a), str(rot_b))
     for res in (plain, rotated):  # the frames it matched in, as (sign of e_0, sign of e_1)
         assert tuple(res.info["pose"]["a"]) in CANDIDATES and tuple(res.info["pose"]["b"]) in CANDIDATES
         assert res.info["coord_weight"] == 1.0  # the coordinate prior, in the canonical frames
         assert res.info["deform"] == [list(st) for st in DEFAULT_DEFORM]  # and the deformation refinement
     assert np.mean(plain.p2p_ab == rotated.p2p_ab) > 0.99
-    off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, coord_weight=0.0).match(a, b)
+    off = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), settings=R0.replace(**{"pose.coord_weight": 0.0})).match(a, b)
     assert off.info["coord_weight"] == 0.0 and off.info["deform"] == []  # it needs the prior
-    assert Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, deform=None).match(a, b).info["deform"] == []
+    assert Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), settings=R0.replace(**{"pose.deform": False})).match(a, b).info["deform"] == []
     for flag, stages in (("--deform", [list(st) for st in DEFAULT_DEFORM]), ("--no-deform", [])):
         code, out, err = run_cli("match", a, b, "-o", str(tmp_path / "m.txt"), "--model", path, "--tta", "0",
                                  "--refine", "0", "--cache-dir", str(tmp_path / "cache"), "--json", "-q", flag)
         assert code == 0, err
         assert json.loads(out)["deform"] == stages
     # a partial A with every principal axis as a candidate up: reported as the axis it took
-    anyup = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0, partial_any_up=True)
+    anyup = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), settings=R0.replace(**{"pose.partial_any_up": True}))
     part = anyup.match(a, b, partial=True, coverage=False)
     assert part.info["pose"]["a_up"] in {s + f"e{i}" for s in "+-" for i in range(3)}
     assert tuple(part.info["pose"]["b"]) in CANDIDATES
-    part = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), refine=0).match(a, b, partial=True, coverage=False)
+    part = Matcher(path, tta=0, cache_dir=str(tmp_path / "cache"), settings=R0).match(a, b, partial=True, coverage=False)
     assert "a_up" not in part.info["pose"]
     assert part.info["deform"] == []  # full pairs only
     assert set(part.info["rigid"]) == {"residual", "start", "used"}  # the rigid registration of a part
@@ -245,7 +249,7 @@ def _swapped_end_features(xyz, tip: float = 0.6):
 
 
 def test_heading_aligned_turns_a_to_the_heading_the_map_shows():
-    from fmatch_cli.match import heading_aligned
+    from fmatch_cli.matching.network_map import heading_aligned
 
     pts, mass = ellipsoid_points()
     ident = torch.arange(pts.shape[0])
@@ -262,7 +266,7 @@ def test_coordinates_keep_front_and_back_apart_where_features_confuse_them(tmp_p
     the coordinates, A turned to B's heading by that map, the search keeps them apart, also when
     A faces the other way; and the refined map is no worse for them."""
     from fmatch_cli.evaluate import geodesic_errors
-    from fmatch_cli.match import network_p2p
+    from fmatch_cli.matching.network_map import network_p2p
 
     ops, shape = _ellipsoid_ops(tmp_path)
     ident = np.arange(ops.n)

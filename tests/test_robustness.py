@@ -287,11 +287,11 @@ def test_outputs_in_impossible_locations(env, tmp_path, monkeypatch):
         raise AssertionError("the work started before the output was checked")
 
     import fmatch_cli.evaluate
-    import fmatch_cli.match
+    import fmatch_cli.matching.pipeline
     import fmatch_cli.train
     import fmatch_cli.transfer
 
-    for target in (fmatch_cli.match.Matcher, fmatch_cli.train.Trainer):
+    for target in (fmatch_cli.matching.pipeline.Matcher, fmatch_cli.train.Trainer):
         monkeypatch.setattr(target, "__init__", no_work)
     monkeypatch.setattr(fmatch_cli.evaluate, "load_ground_truth", no_work)
     monkeypatch.setattr(fmatch_cli.transfer, "transfer", no_work)

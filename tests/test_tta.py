@@ -1,6 +1,7 @@
 """The adaptive TTA rule: its stopping test on synthetic loss sequences, and the rule on small
 meshes (a shape with itself has nothing to adapt to; two different shapes keep falling)."""
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -19,7 +20,19 @@ torch.set_num_threads(1)
 from fmatch_cli.checkpoint import load_model  # noqa: E402
 from fmatch_cli.cli import cli  # noqa: E402
 from fmatch_cli.errors import FmatchError  # noqa: E402
-from fmatch_cli.match import Matcher, TTAPolicy, adaptive_tta, loss_plateau, map_distortions  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.matching.partial import map_distortions  # noqa: E402
+from fmatch_cli.matching.tta import adaptive_tta, loss_plateau  # noqa: E402
+from fmatch_cli.settings import DEFAULTS  # noqa: E402
+
+
+def TTAPolicy(**fields):
+    """The adaptive rule's settings with these fields replaced (200 vertices a step: faster)."""
+    return dataclasses.replace(DEFAULTS.tta, sample=200, **fields)
+
+
+def with_policy(policy):
+    return dataclasses.replace(DEFAULTS, tta=policy)
 from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
 from fmatch_cli.preprocess import load_shape  # noqa: E402
 from fmatch_cli.train import Trainer  # noqa: E402
@@ -78,7 +91,7 @@ class TestAdaptiveTTA(unittest.TestCase):
         cls.tmp.cleanup()
 
     def adapt(self, i, j, policy):
-        return adaptive_tta(self.model, self.ops[i], self.ops[j], policy, sample=200)
+        return adaptive_tta(self.model, self.ops[i], self.ops[j], policy)
 
     def test_stops_early_on_a_shape_with_itself_and_goes_on_between_two_shapes(self):
         policy = TTAPolicy(window=5, min_drop=0.01, max_steps=25, far_loss=math.inf)
@@ -121,8 +134,9 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertTrue(changed)  # the first block adapted too
 
     def test_matcher_records_the_rule_and_the_trained_weights_stay(self):
-        m = Matcher(self.model_path, cache_dir=self.cache, sample=200,
-                    tta_policy=TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, confident=None))
+        m = Matcher(self.model_path, cache_dir=self.cache,
+                    settings=with_policy(TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf,
+                                                   confident=None)))
         before = {k: v.clone() for k, v in m.model.state_dict().items()}
         info = m.match(self.files[0], self.files[0]).info
         self.assertEqual((info["tta"], info["tta_scope"], info["tta_stop"], info["tta_steps"]),
@@ -138,7 +152,7 @@ class TestAdaptiveTTA(unittest.TestCase):
         def info(confident):  # select=False: the adapted map is written whatever its distortion
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=7,
                                confident=confident, select=False)
-            return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
+            return Matcher(self.model_path, cache_dir=self.cache, settings=with_policy(policy)).match(
                 self.files[1], self.files[2]).info
         kept, doubted = info(0.0), info(1.01)  # every map is at least 0 and below 1.01 confident
         self.assertIn("tta_distortion_first", doubted)
@@ -159,8 +173,8 @@ class TestAdaptiveTTA(unittest.TestCase):
         def info(distortions, select=True):
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=5,
                                confident=1.01, select=select)
-            with mock.patch("fmatch_cli.match.map_distortions", return_value=distortions):
-                return Matcher(self.model_path, cache_dir=self.cache, sample=200, tta_policy=policy).match(
+            with mock.patch("fmatch_cli.matching.pipeline.map_distortions", return_value=distortions):
+                return Matcher(self.model_path, cache_dir=self.cache, settings=with_policy(policy)).match(
                     self.files[1], self.files[2]).info
         trained, adapted, unselected = info([0.1, 0.2]), info([0.2, 0.1]), info([0.1, 0.2], select=False)
         self.assertEqual(trained["tta_kept"], "trained")
@@ -175,7 +189,7 @@ class TestAdaptiveTTA(unittest.TestCase):
         out = os.path.join(self.tmp.name, "kept.txt")
         args = ["match", self.files[0], self.files[0], "-o", out, "--model", self.model_path,
                 "--cache-dir", self.cache]
-        with mock.patch("fmatch_cli.match.map_distortions", return_value=[0.1, 0.2]):
+        with mock.patch("fmatch_cli.matching.pipeline.map_distortions", return_value=[0.1, 0.2]):
             r = CliRunner().invoke(cli, args)
         self.assertEqual(r.exit_code, 0, r.output)
         self.assertIn("the trained weights' map kept (less distorted)", r.stderr)

@@ -26,28 +26,20 @@ from scipy.spatial import cKDTree
 
 from .axiomatic import farthest_points
 from .rigid import RigidFit
+from .settings import DEFAULTS, PartialSettings
 
-ANCHORS = 16           # anchors on the placed piece
-PIECE_DISTANCE = 1.0   # a point of A within this many B vertex spacings of B belongs to the piece
-ANCHOR_DISTANCE = 0.5  # anchors from the piece's points closer than this, where there are enough
-SOURCES = 48           # source vertices of geodesic_distortion
-SPREAD = 32            # anchors of the second pass, spread over all of A (0: one pass)
-SAMPLES = 300          # points of A whose images are tested for agreement (consistent_points)
-SAMPLE_BUDGET = 6e6    # ... fewer on large shapes (20k points in all or more): samples x (n_a + n_b) at most
-MIN_SAMPLES = 50
-TOLERANCE = 0.1        # agreement: distances kept within this share of A's mean distance
-GRAPH_NEIGHBOURS = 8   # a point cloud's graph: each point to its nearest 8
+_S = DEFAULTS.partial  # every tuned value: settings.PartialSettings
 
 
-def edge_graph(X: np.ndarray, faces: np.ndarray) -> csr_matrix:
+def edge_graph(X: np.ndarray, faces: np.ndarray, neighbours: int = _S.graph_neighbours) -> csr_matrix:
     """(n, n) symmetric sparse graph of the mesh edges of X (n, 3), weighted by length; for a
-    point cloud (no faces) each point joined to its GRAPH_NEIGHBOURS nearest."""
+    point cloud (no faces) each point joined to its `neighbours` nearest."""
     n = len(X)
     if len(faces):
         f = np.asarray(faces)
         i, j = f.ravel(), np.roll(f, -1, axis=1).ravel()
     else:
-        _, idx = cKDTree(X).query(X, k=min(GRAPH_NEIGHBOURS + 1, n))
+        _, idx = cKDTree(X).query(X, k=min(neighbours + 1, n))
         i, j = np.repeat(np.arange(n), idx.shape[1] - 1), idx[:, 1:].ravel()
     edges = np.unique(np.sort(np.stack([i, j], 1), axis=1), axis=0)  # each edge once
     edges = edges[edges[:, 0] != edges[:, 1]]
@@ -56,10 +48,10 @@ def edge_graph(X: np.ndarray, faces: np.ndarray) -> csr_matrix:
     return coo_matrix((length, (i, j)), shape=(n, n)).tocsr()
 
 
-def placed_piece(fit: RigidFit, G_a: csr_matrix) -> np.ndarray:
+def placed_piece(fit: RigidFit, G_a: csr_matrix, distance: float = _S.piece_distance) -> np.ndarray:
     """Indices of A's points in the largest connected piece (along G_a) that fit places within
-    PIECE_DISTANCE of B's vertices."""
-    near = np.flatnonzero(fit.distances < PIECE_DISTANCE)
+    `distance` of B's vertices (B's vertex spacings)."""
+    near = np.flatnonzero(fit.distances < distance)
     if len(near) == 0:
         return near
     _, label = connected_components(G_a[near][:, near], directed=False)
@@ -80,17 +72,18 @@ def by_distances(G_a: csr_matrix, G_b: csr_matrix, anc_a: np.ndarray, anc_b: np.
     return cKDTree(_distances(G_b, anc_b)).query(_distances(G_a, anc_a))[1]
 
 
-def sample_count(n_a: int, n_b: int) -> int:
-    """How many points consistent_points tests on shapes of n_a and n_b points: SAMPLES, fewer
-    where SAMPLES Dijkstra runs on each graph would pass SAMPLE_BUDGET distances (each run costs
-    time and memory in proportion to the shape's size), and 0 where that leaves fewer than
-    MIN_SAMPLES (over 120k points in all)."""
-    count = int(min(SAMPLES, SAMPLE_BUDGET // max(n_a + n_b, 1)))
-    return count if count >= MIN_SAMPLES else 0
+def sample_count(n_a: int, n_b: int, cfg: PartialSettings = _S) -> int:
+    """How many points consistent_points tests on shapes of n_a and n_b points:
+    cfg.consistency_samples, fewer where that many Dijkstra runs on each graph would pass
+    cfg.consistency_budget distances (each run costs time and memory in proportion to the
+    shape's size), and 0 where that leaves fewer than cfg.consistency_min (by default: over
+    120k points in all)."""
+    count = int(min(cfg.consistency_samples, cfg.consistency_budget // max(n_a + n_b, 1)))
+    return count if count >= cfg.consistency_min else 0
 
 
 def consistent_points(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, p2p_ab: np.ndarray,
-                      samples: int | None = None, tolerance: float = TOLERANCE) -> np.ndarray:
+                      samples: int | None = None, tolerance: float = _S.consistency_tolerance) -> np.ndarray:
     """Indices of A's points whose images under p2p_ab keep their graph distances to each other:
     of `samples` [default: sample_count] farthest points of X_a, the largest group found with every pairwise
     |d_A - d_B| under 2 * tolerance times A's mean distance (points taken greedily by the
@@ -110,17 +103,17 @@ def consistent_points(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, p2p_ab:
 
 
 def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matrix,
-                 anchors: int = ANCHORS) -> tuple[np.ndarray, dict]:
+                 cfg: PartialSettings = _S) -> tuple[np.ndarray, dict]:
     """(p2p_ab (n_a,), info): with fit placing A's points X_a (n_a, 3) on B, and G_a, G_b their
     edge graphs, the points of A's placed piece (placed_piece) go to their nearest vertices of B
     (fit.nearest), every other point to the vertex of B whose graph distances to the anchors'
-    images are nearest its own to the anchors (by_distances; farthest points of the piece,
-    preferring its points within ANCHOR_DISTANCE); info: piece (its share of A's points),
+    images are nearest its own to the anchors (by_distances; cfg.anchors farthest points of the
+    piece, preferring its points within cfg.anchor_distance); info: piece (its share of A's points),
     anchors. A piece of under 3 points: fit.nearest."""
-    piece = placed_piece(fit, G_a)
+    piece, anchors = placed_piece(fit, G_a, cfg.piece_distance), cfg.anchors
     if len(piece) < 3:
         return fit.nearest.copy(), dict(piece=round(len(piece) / len(X_a), 4), anchors=0)
-    tight = piece[fit.distances[piece] < ANCHOR_DISTANCE]
+    tight = piece[fit.distances[piece] < cfg.anchor_distance]
     among = tight if len(tight) >= anchors else piece
     anc_a = among[farthest_points(X_a[among], anchors)]
     p2p_ab = by_distances(G_a, G_b, anc_a, fit.nearest[anc_a])
@@ -129,15 +122,16 @@ def anchored_map(X_a: np.ndarray, fit: RigidFit, G_a: csr_matrix, G_b: csr_matri
 
 
 def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_matrix,
-               keep: np.ndarray | None = None, spread: int = SPREAD) -> tuple[np.ndarray, int]:
+               keep: np.ndarray | None = None, spread: int = _S.anchored_spread,
+               cfg: PartialSettings = _S) -> tuple[np.ndarray, int]:
     """(p2p_ab (n_a,), anchors): the map by distances (by_distances) again, from `spread`
     anchors spread over the points of all of A that p2p_ab keeps consistent
     (consistent_points), anchored_map's anchors being on one piece, which tells distances far
     from it poorly; the points `keep` (indices of A, the placed piece) keep their images. Where
     fewer than 3 points agree, or the shapes are too large to test any (sample_count 0),
     p2p_ab unchanged and 0."""
-    samples = sample_count(G_a.shape[0], G_b.shape[0]) if spread > 0 else 0
-    agree = consistent_points(X_a, G_a, G_b, p2p_ab, samples=samples) if samples else []
+    samples = sample_count(G_a.shape[0], G_b.shape[0], cfg) if spread > 0 else 0
+    agree = consistent_points(X_a, G_a, G_b, p2p_ab, samples, cfg.consistency_tolerance) if samples else []
     if len(agree) < 3:
         return p2p_ab, 0
     anc_a = agree[farthest_points(X_a[agree], spread)]
@@ -147,7 +141,7 @@ def spread_map(X_a: np.ndarray, p2p_ab: np.ndarray, G_a: csr_matrix, G_b: csr_ma
     return out, int(len(anc_a))
 
 
-def distortion_of(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, sources: int = SOURCES):
+def distortion_of(X_a: np.ndarray, G_a: csr_matrix, G_b: csr_matrix, sources: int = _S.distortion_sources):
     """p2p_ab -> its geodesic_distortion (float), read from `sources` farthest points of A (X_a),
     whose graph distances on A (G_a) are computed once here for every map measured."""
     src = farthest_points(X_a, sources, seed=1)

@@ -27,55 +27,49 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .settings import DEFAULTS, AxiomaticSettings
 from .spectral import wks
 
-# chosen on 10 FAUST_r validation pairs of training shapes (docs/axiomatic.md)
-K0 = 30            # size of the solved map (solve_fmap's default)
-N_DESCR = 100      # WKS energies computed; every DESCR_STEP-th is kept
-DESCR_STEP = 5
-WKS_EIG = 50       # eigenpairs the descriptors are built from
-W_DESC, W_LAP, W_DCOMM, W_ORIENT = 1.0, 1e-2, 1e-1, 1.0
-MASK = "resolvent"  # the Laplacian commutativity's penalty (laplacian_mask)
-LBFGS_ITERS = 300
-K_FINAL = 200      # ZoomOut's last size
-ZOOM_STEP = 5
-SAMPLES = 1000     # farthest-point samples per shape for ZoomOut's sizes before the last
+_S = DEFAULTS.axiomatic  # every tuned value: settings.AxiomaticSettings
 
 
 @dataclass(frozen=True)
 class Start:
     """One starting map of match_shapes: the energy solved at size k0, with WKS built from
-    n_eig eigenpairs (every step-th of N_DESCR energies kept) and the terms' weights."""
+    n_eig eigenpairs (every step-th of the descriptors' energies kept) and the terms' weights."""
 
     k0: int
-    n_eig: int = WKS_EIG
-    step: int = DESCR_STEP
-    weights: tuple = (W_DESC, W_LAP, W_DCOMM, W_ORIENT)
-    mask: str = MASK
+    n_eig: int = _S.wks_eigenpairs
+    step: int = _S.descriptor_step
+    weights: tuple = tuple(_S.weights)
+    mask: str = _S.mask
 
     def describe(self) -> dict:
         return dict(k0=self.k0, wks_eigenpairs=self.n_eig, descriptor_step=self.step, weights=list(self.weights))
 
 
-# start_score's weights of the log residuals (confidence.py), chosen on the validation pairs of
-# bench/zoomout_starts.py: the confidence's own weights put most on the orientation residual,
-# which ranks the maps of one pair worse than the orthogonality and area residuals do
-START_WEIGHTS = dict(orthogonality=1.0, area=1.0, bijectivity=1.0, orientation=0.25)
-# the wide energy: WKS from 128 eigenpairs (every 2nd of 100 energies: 50 channels), Laplacian and
-# descriptor commutativity ten times as strong; it fails on other pairs than the light one
-WIDE = dict(n_eig=128, step=2, weights=(1.0, 0.1, 1.0, 1.0))
-START_SIZES = (20, 25, 30, 35)
-# chosen on 60 FAUST_r validation pairs of training shapes (docs/axiomatic.md): the light and the
-# wide energy at each size first, then the two mixed ones (light descriptors with the strong
-# weights, wide descriptors with the light weights); match_shapes stops at the first start,
-# from the MIN_STARTS-th on, whose start_score reaches STOP_SCORE
-STARTS = (tuple(s for k0 in START_SIZES for s in (Start(k0), Start(k0, **WIDE)))
-          + tuple(s for k0 in START_SIZES for s in (Start(k0, weights=WIDE["weights"]),
-                                                    Start(k0, n_eig=WIDE["n_eig"], step=WIDE["step"]))))
-STOP_SCORE = 9.4
-MIN_STARTS = 2
-REZOOM_START = 50  # the kept map's Sinkhorn ZoomOut: from this many eigenfunctions ...
-REZOOM_STEP = 20   # ... to K_FINAL, this many more at each size
+def starts_of(cfg: AxiomaticSettings = _S) -> tuple:
+    """The starts match_shapes tries, in order: the light and the wide energy at each of
+    cfg.start_sizes, then the two mixed ones (light descriptors with the wide weights, wide
+    descriptors with the light weights). The wide energy: WKS from more eigenpairs, Laplacian and
+    descriptor commutativity ten times as strong; it fails on other pairs than the light one."""
+    light = dict(n_eig=cfg.wks_eigenpairs, step=cfg.descriptor_step, weights=tuple(cfg.weights), mask=cfg.mask)
+    wide = dict(n_eig=cfg.wide_eigenpairs, step=cfg.wide_step, weights=tuple(cfg.wide_weights), mask=cfg.mask)
+    sizes = cfg.start_sizes
+    return (tuple(s for k0 in sizes for s in (Start(k0, **light), Start(k0, **wide)))
+            + tuple(s for k0 in sizes for s in (Start(k0, **dict(light, weights=wide["weights"])),
+                                                Start(k0, **dict(wide, weights=light["weights"])))))
+
+
+def match_options(cfg: AxiomaticSettings = _S) -> dict:
+    """match_shapes' keyword arguments from the settings."""
+    return dict(starts=starts_of(cfg), k_final=cfg.k_final, step=cfg.zoom_step, samples=cfg.samples,
+                stop_score=cfg.stop_score, min_starts=cfg.min_starts, rezoom_start=cfg.rezoom_start or None,
+                rezoom_step=cfg.rezoom_step, start_weights=cfg.start_weights, n_descr=cfg.descriptors,
+                iters=cfg.lbfgs_iters)
+
+
+STARTS = starts_of()
 
 
 @dataclass
@@ -97,7 +91,8 @@ class SpectralData:
         return self.grad_x is not None
 
 
-def descriptors(s: SpectralData, n_descr: int = N_DESCR, step: int = DESCR_STEP, n_eig: int = WKS_EIG):
+def descriptors(s: SpectralData, n_descr: int = _S.descriptors, step: int = _S.descriptor_step,
+                n_eig: int = _S.wks_eigenpairs):
     """(n, p) WKS channels (unit L2(M) norm) from the first n_eig eigenpairs, every step-th kept."""
     d = wks(s.evals, s.evecs, n_descr=n_descr, n_eig=min(n_eig, s.evals.shape[0]), mass=s.mass)
     return d[:, ::step]
@@ -172,14 +167,14 @@ def initial_map(s_a: SpectralData, s_b: SpectralData, k0: int) -> np.ndarray:
     return C
 
 
-def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = K0, weights=None, n_descr: int = N_DESCR,
-               step: int = DESCR_STEP, n_eig: int = WKS_EIG, iters: int = LBFGS_ITERS, orient: bool = True,
-               mask: str = MASK):
+def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = _S.k0, weights=None, n_descr: int = _S.descriptors,
+               step: int = _S.descriptor_step, n_eig: int = _S.wks_eigenpairs, iters: int = _S.lbfgs_iters,
+               orient: bool = True, mask: str = _S.mask):
     """(C_ba (k0, k0), info dict): the energy's minimiser by L-BFGS-B from initial_map.
     The orientation term is used where both shapes have gradient operators (faces) and orient."""
     from scipy.optimize import fmin_l_bfgs_b
 
-    weights = tuple(weights or (W_DESC, W_LAP, W_DCOMM, W_ORIENT))
+    weights = tuple(weights or _S.weights)
     k0 = int(min(k0, s_a.evals.shape[0], s_b.evals.shape[0]))
     use_orient = bool(orient and weights[3] > 0 and s_a.oriented and s_b.oriented)
     desc_a = descriptors(s_a, n_descr, step, n_eig)
@@ -258,13 +253,14 @@ def refine(C_ba, s_a: SpectralData, s_b: SpectralData, sub_a, sub_b, k_final: in
     return C_ba, p2p_ab.numpy(), p2p_ba.numpy()
 
 
-def start_score(residuals: dict) -> float:
+def start_score(residuals: dict, weights: dict | None = None) -> float:
     """How match_shapes ranks the maps of one pair's starts (higher: kept), from their
-    confidence.residuals: minus the START_WEIGHTS-weighted sum of the log residuals, as in the
+    confidence.residuals: minus the weights-weighted (settings: axiomatic.start_weights) sum of the log residuals, as in the
     confidence's model but weighted for telling a pair's maps apart (docs/axiomatic.md)."""
     from . import confidence
 
-    w = np.array([START_WEIGHTS[n] for n in confidence.WEIGHTS])
+    weights = _S.start_weights if weights is None else weights
+    w = np.array([weights[n] for n in confidence.NAMES])
     return -float(confidence.features(residuals) @ w)
 
 
@@ -272,16 +268,19 @@ def _as_start(spec) -> "Start":
     return spec if isinstance(spec, Start) else Start(int(spec))
 
 
-def solve_start(s_a: SpectralData, s_b: SpectralData, spec: Start, orient: bool = True, weights=None):
+def solve_start(s_a: SpectralData, s_b: SpectralData, spec: Start, orient: bool = True, weights=None,
+                n_descr: int = _S.descriptors, iters: int = _S.lbfgs_iters):
     """solve_fmap for one Start (weights, when given, replace the spec's): (C_ba (k0, k0), info)."""
     return solve_fmap(s_a, s_b, k0=spec.k0, weights=weights or spec.weights, n_eig=spec.n_eig, step=spec.step,
-                      orient=orient, mask=spec.mask)
+                      orient=orient, mask=spec.mask, n_descr=n_descr, iters=iters)
 
 
-def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: int = ZOOM_STEP,
-                 samples: int = SAMPLES, orient: bool = True, weights=None, transport: bool = True,
-                 stop_score: float | None = STOP_SCORE, min_starts: int = MIN_STARTS,
-                 rezoom_start: int | None = REZOOM_START, rezoom_step: int = REZOOM_STEP):
+def match_shapes(shape_a, shape_b, starts=None, k_final: int = _S.k_final, step: int = _S.zoom_step,
+                 samples: int = _S.samples, orient: bool = True, weights=None, transport: bool = True,
+                 stop_score: float | None = _S.stop_score, min_starts: int = _S.min_starts,
+                 rezoom_start: int | None = _S.rezoom_start, rezoom_step: int = _S.rezoom_step,
+                 start_weights: dict | None = None, n_descr: int = _S.descriptors, iters: int = _S.lbfgs_iters,
+                 max_targets: int = DEFAULTS.refine.max_targets):
     """(p2p_ab (n_a,), p2p_ba (n_b,), C_ba (k, k), info) for two spectral.SpectralShape.
 
     starts: Start specs or sizes k0 (an int: one start) [STARTS]. Each start is solved
@@ -293,12 +292,12 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     With transport, the kept map is refined once more at full resolution by Sinkhorn ZoomOut
     (maps.zoomout_both, the maps at every size read from the entropic transport plan) from
     rezoom_start eigenfunctions to k_final by rezoom_step (rezoom_start None, or a shape over
-    maps.MAX_TARGETS vertices: only the final maps are the plan's); without transport (a
+    max_targets vertices: only the final maps are the plan's); without transport (a
     partial A whose area cannot cover all of B) its maps are the nearest neighbours."""
     import torch
 
     from . import confidence
-    from .maps import MAX_TARGETS, sinkhorn_maps, spectral_points, zoomout_both
+    from .maps import sinkhorn_maps, spectral_points, zoomout_both
 
     s_a, s_b = spectral_data(shape_a, orient), spectral_data(shape_b, orient)
     k_final = int(min(k_final, s_a.evals.shape[0], s_b.evals.shape[0]))
@@ -308,12 +307,12 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
     starts = [_as_start(starts)] if np.isscalar(starts) or isinstance(starts, Start) else [_as_start(k) for k in starts]
     best, tried = None, []
     for n, spec in enumerate(starts):
-        C0, info = solve_start(s_a, s_b, spec, orient, weights)
+        C0, info = solve_start(s_a, s_b, spec, orient, weights, n_descr, iters)
         C_ba, p2p_ab, p2p_ba = refine(C0, s_a, s_b, sub_a, sub_b, k_final, step)
         score = None
         if len(starts) > 1:
             res = confidence.shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba)
-            score = start_score(res)
+            score = start_score(res, start_weights)
             tried.append(dict(spec.describe(), score=round(score, 4), confidence=round(confidence.score(res), 4)))
         else:
             tried.append(dict(spec.describe(), score=None, confidence=None))
@@ -323,7 +322,7 @@ def match_shapes(shape_a, shape_b, starts=None, k_final: int = K_FINAL, step: in
             break
     _, C_ba, p2p_ab, p2p_ba, info = best
     t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
-    if transport and (rezoom_start is None or max(len(s_a.mass), len(s_b.mass)) > MAX_TARGETS):
+    if transport and (rezoom_start is None or max(len(s_a.mass), len(s_b.mass)) > max_targets):
         points_a, points_b = spectral_points(t(C_ba), t(shape_a.evecs), t(shape_b.evecs))
         p2p_ab, p2p_ba = (p.numpy() for p in sinkhorn_maps(points_a, points_b, t(shape_a.mass), t(shape_b.mass)))
     elif transport:

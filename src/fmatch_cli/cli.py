@@ -14,6 +14,7 @@ import click
 
 from . import __version__
 from .errors import FmatchError
+from .settings import DEFAULTS
 
 _state = {"quiet": False}
 
@@ -321,6 +322,47 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               + (f", last loss {stats['loss']:.3f}" if stats else ""))
 
 
+# expert flags kept under their old names (hidden): each sets one settings key
+_SETTING_FLAGS = {"--tta-scope": "tta.scope", "--refine": "refine.start", "--feature-weight": "refine.feature_weight",
+                  "--coord-weight": "pose.coord_weight", "--deform": "pose.deform", "--rigid": "partial.rigid",
+                  "--anchored": "partial.anchored", "--one-way": "refine.both_ways", "--nearest": "refine.transport"}
+
+
+def _hidden_setting_options(f):
+    """The expert flags of earlier versions, hidden: each is one --set KEY=VALUE (a deprecation
+    warning says which)."""
+    hidden = [click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), hidden=True),
+              click.option("--refine", type=click.IntRange(0), hidden=True),
+              click.option("--feature-weight", type=click.FloatRange(0), hidden=True),
+              click.option("--coord-weight", type=click.FloatRange(0), hidden=True),
+              click.option("--deform/--no-deform", default=None, hidden=True),
+              click.option("--rigid/--no-rigid", default=None, hidden=True),
+              click.option("--anchored/--no-anchored", default=None, hidden=True),
+              click.option("--one-way", is_flag=True, default=None, hidden=True),
+              click.option("--nearest", is_flag=True, default=None, hidden=True),
+              click.option("--both", "both_old", is_flag=True, hidden=True, help="Deprecated name of --write-ba.")]
+    for opt in hidden:
+        f = opt(f)
+    return f
+
+
+def match_settings(config, assignments, flags: dict):
+    """(Settings, given keys): the defaults, then --config FILE's values, then the hidden expert
+    flags, then --set KEY=VALUE, later ones winning."""
+    from .settings import DEFAULTS, parse_assignments, read_config, with_values
+
+    values = dict(read_config(config)) if config else {}
+    for opt, value in flags.items():
+        key = _SETTING_FLAGS[opt]
+        name = opt if value is not False else "--no-" + opt[2:]
+        if opt in ("--one-way", "--nearest"):
+            value = not value
+        _deprecated(name, f"--set {key}={str(value).lower() if isinstance(value, bool) else value}")
+        values[key] = value
+    values.update(parse_assignments(assignments))
+    return with_values(DEFAULTS, values), set(values)
+
+
 @cli.command()
 @click.argument("meshes", nargs=-1, type=click.Path(), metavar="[A B]")
 @click.option("-o", "--out", type=click.Path(dir_okay=False), help="Output map A -> B (.txt or .npy).")
@@ -331,59 +373,23 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 @click.option("--method", type=click.Choice(["network", "zoomout"]), default="network", show_default=True,
               help="zoomout: the axiomatic WKS + ZoomOut baseline, no trained model.")
 @click.option("--tta", default="auto", type=TTASteps(), show_default=True,
-              help="Test-time adaptation: 'auto' keeps a map of the trained weights that is at least 0.5 "
-                   "confident and adapts the last block for 60 steps where it is less, then writes the less "
-                   "distorted of the two maps (a partial A: adapts while the loss falls; docs/tta.md); N: "
-                   "exactly N steps of --tta-scope (0: none).")
-@click.option("--tta-scope", type=click.Choice(["head", "last", "all"]), default="last", show_default=True,
-              help="Weights a fixed --tta N adapts: the last block, output layer and solver (head), the output "
-                   "layer and solver (last), or all.")
-@click.option("--refine", default=40, show_default=True, type=click.IntRange(0),
-              help="ZoomOut refinement of the network's feature map, from this many eigenfunctions to k "
-                   "(0: the plain feature nearest neighbours).")
-@click.option("--feature-weight", default=6.0, show_default=True, type=click.FloatRange(0),
-              help="Weight of the network features (32 principal axes) joined to the spectral embedding "
-                   "in the refinement's searches (0: plain ZoomOut).")
-@click.option("--coord-weight", default=1.0, show_default=True, type=click.FloatRange(0),
-              help="Weight of the shapes' canonical-pose coordinates, A turned to B's heading (a partial A "
-                   "also moved to its place), in the map's searches; coordinate-input models (smal, "
-                   "smal_partial) only (0: features alone; docs/pose.md).")
-@click.option("--deform/--no-deform", default=True, show_default=True,
-              help="Deformation refinement for full pairs of coordinate-input models (shapes up to 20000 "
-                   "vertices): A moved onto B along the map by a smooth displacement, then the map refined "
-                   "again with the coordinates weighing more, in two stages (docs/pose.md).")
-@click.option("--rigid/--no-rigid", default=True, show_default=True,
-              help="For a partial A: register A rigidly onto B (trimmed ICP from the map's fit, the motion "
-                   "most of the map agrees with and the files' own frame, then 96 rotations where these do not "
-                   "place it); where A then lies on B (residual under 1.3 vertex spacings), match again with "
-                   "the moved coordinates weighing heavily, with no TTA; with --method zoomout each vertex of "
-                   "A goes to its nearest vertex of B (docs/partial.md).")
-@click.option("--anchored/--no-anchored", default=True, show_default=True,
-              help="For a partial A that --rigid does not place (a part in another pose): place its largest "
-                   "piece on B (the ICP trimmed to half of A) and match the rest by geodesic distances to "
-                   "anchors on that piece; kept where that map distorts distances less than half as much as "
-                   "the network's and does not turn A over, with no TTA (docs/partial.md).")
-@click.option("--one-way", is_flag=True,
-              help="Refine the map A -> B alone (faster; by default A -> B and B -> A are refined together, "
-                   "except for a partial A or a shape over 20000 vertices).")
-@click.option("--nearest", is_flag=True,
-              help="End the both-ways refinement with nearest neighbours instead of the transport plan "
-                   "(faster; see README, 'How it works').")
+              help=f"Test-time adaptation: 'auto' keeps a map of the trained weights that is at least "
+                   f"{DEFAULTS.tta.confident} confident and adapts the last block for {DEFAULTS.tta.doubtful_steps} "
+                   "steps where it is less, then writes the less distorted of the two maps (a partial A: adapts "
+                   "where it is not placed on B; docs/tta.md); N: exactly N steps (0: none).")
+@click.option("--partial/--full", "partial", default=None,
+              help=f"A is a partial shape of B, or not, for every pair [default: detected per pair: an open A "
+                   f"with less than {DEFAULTS.partial.area_ratio:.0%} of B's area].")
 @click.option("--write-ba", "both", is_flag=True,
               help="Also write the map B -> A: next to OUT with the suffix _ba (batch: <B>__<A> in OUT_DIR).")
-@click.option("--both", "both_old", is_flag=True, hidden=True, help="Deprecated name of --write-ba.")
 @click.option("--fmap", type=click.Path(dir_okay=False),
               help="Save the k x k functional map C_ba (.npy or .txt); single pair only.")
-@click.option("--partial/--full", "partial", default=None,
-              help="A is a partial shape of B, or not, for every pair [default: detected per pair: an open A "
-                   "with less than 90% of B's area].")
-@click.option("--json", "as_json", is_flag=True,
-              help="Print a JSON summary on stdout (batch: of the whole batch).")
-@click.option("--view", "view_page", type=click.Path(dir_okay=False),
-              help="Also write an HTML page showing the match (see fmatch view).")
 @click.option("--coverage", "coverage_out", type=click.Path(dir_okay=False),
-              help="Write the region of B that A covers: one 0/1 per vertex of B (.txt or .npy) "
-                   "[found for a partial A anyway and summarised in --json]; single pair only.")
+              help="Write the region of B that A covers: one 0/1 per vertex of B (.txt or .npy); single pair only.")
+@click.option("--view", "view_page", type=click.Path(dir_okay=False),
+              help="Also write an HTML page showing the match (see fmatch view); single pair only.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print a JSON summary on stdout: each stage's decisions and seconds (batch: of the whole batch).")
 @click.option("--pairs", type=click.Path(dir_okay=False), help="Batch: file of 'A B' lines (paths or names).")
 @click.option("--data", type=click.Path(file_okay=False), help="Batch: folder where pair names are looked up.")
 @click.option("--out-dir", type=click.Path(file_okay=False), help="Batch: folder for <A>__<B>.txt maps.")
@@ -391,10 +397,16 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
               help="Batch: output file type.")
 @click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(1, 256), help="Batch: processes.")
 @click.option("--shard", default=None, help="Batch: I/N, take every N-th pair starting at the I-th.")
+@click.option("--config", type=click.Path(dir_okay=False),
+              help="Settings file (TOML, [section] tables; see --print-config and docs/cli.md).")
+@click.option("--set", "assignments", multiple=True, metavar="KEY=VALUE",
+              help="One setting, e.g. --set refine.start=20 (repeatable; after --config).")
+@click.option("--print-config", is_flag=True, help="Print the effective settings as TOML and exit.")
+@_hidden_setting_options
 @common_options()
-def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, coord_weight, deform, rigid, anchored,
-          one_way, nearest, both, both_old, fmap, partial,
-          as_json, view_page, coverage_out, pairs, data, out_dir, fmt, jobs, shard, cache_dir, device, quiet):
+def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, view_page, as_json, pairs, data,
+          out_dir, fmt, jobs, shard, config, assignments, print_config, tta_scope, refine, feature_weight,
+          coord_weight, deform, rigid, anchored, one_way, nearest, both_old, cache_dir, device, quiet):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
     import os
@@ -402,10 +414,12 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     import numpy as np
     import torch
 
-    from .confidence import LOW_CONFIDENCE, low_confidence_warning
+    from .confidence import low_confidence_warning
     from .io_maps import check_writable, write_map, write_text_atomic
-    from .match import DEFAULT_DEFORM, PARTIAL_RIGID, Matcher, batch_jobs, resolve_pairs, run_batch
-    from .match import shard as take_shard
+    from .matching.batch import batch_jobs, resolve_pairs, run_batch
+    from .matching.batch import shard as take_shard
+    from .matching.pipeline import Matcher
+    from .settings import usage_conflicts
     from .train import select_device
 
     torch.set_num_threads(1)
@@ -413,19 +427,25 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
         _deprecated("--both", "--write-ba")
         both = True
     given = _given_options(click.get_current_context())
+    flags = {opt: value for opt, value in (("--tta-scope", tta_scope), ("--refine", refine),
+                                           ("--feature-weight", feature_weight), ("--coord-weight", coord_weight),
+                                           ("--deform", deform), ("--rigid", rigid), ("--anchored", anchored),
+                                           ("--one-way", one_way), ("--nearest", nearest)) if value is not None}
+    settings, keys = match_settings(config, assignments, flags)
+    if print_config:
+        click.echo(settings.to_toml(), nl=False)
+        return
     if method == "zoomout":
-        network_only = [o for o in ("--model", "--tta", "--tta-scope", "--feature-weight", "--coord-weight",
-                                    "--refine", "--deform", "--one-way", "--nearest") if o in given]
+        network_only = [o for o in ("--model", "--tta") if o in given]
         if network_only:
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
+    for problem in usage_conflicts(settings, keys, method, tta):
+        raise click.UsageError(problem)
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
     if not pairs and batch_only:
         raise click.UsageError(f"{', '.join(batch_only)}: batch options, used only with --pairs")
     dev = str(select_device(device))
-    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, tta_scope=tta_scope,
-                  refine=refine, feature_weight=feature_weight, bijective=not one_way, sinkhorn=not nearest,
-                  coord_weight=coord_weight, deform=DEFAULT_DEFORM if deform else (),
-                  partial_rigid=PARTIAL_RIGID if rigid else None, partial_anchored=anchored)
+    kwargs = dict(model=model, method=method, tta=tta, device=dev, cache_dir=cache_dir, settings=settings)
     if pairs:
         if meshes or out:
             raise click.UsageError("give either A B -o OUT or --pairs with --out-dir")
@@ -441,10 +461,10 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
         todo = take_shard(resolve_pairs(pairs, data), shard)
         check_writable(out_dir, folder=True)
         jobs_ = batch_jobs(todo, out_dir, "." + fmt, both)
-        Matcher(**kwargs)  # fail early on a bad model, before forking workers
+        _check_pose_keys(Matcher(**kwargs), keys)  # fail early on a bad model, before forking workers
         con = _console()
         con.print(f"{len(todo)} pairs, {len(todo) - len(jobs_)} already done, {len(jobs_)} to match")
-        failed = []
+        failed, low = [], settings.confidence.low
         with progress(quiet) as bar:
             task = bar.add_task("match", total=len(jobs_), info="")
 
@@ -452,7 +472,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
                 idx, err, sec, conf = r
                 if err:
                     failed.append((idx, err))
-                elif conf < LOW_CONFIDENCE:
+                elif conf < low:
                     doubtful.append((idx, conf))
                 bar.update(task, advance=1, info=f"{sec:.1f} s" + (" [red]failed[/red]" if err else f", confidence {conf:.2f}"))
 
@@ -460,7 +480,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
             run_batch(jobs_, kwargs, jobs, on_done=done, partial=partial)
         if doubtful and not quiet:
             click.echo(f"fmatch: warning: {len(doubtful)} of {len(jobs_)} maps have a low confidence (below "
-                       f"{LOW_CONFIDENCE}): " + ", ".join(f"pair {i + 1} ({c:.2f})" for i, c in sorted(doubtful)[:10])
+                       f"{low}): " + ", ".join(f"pair {i + 1} ({c:.2f})" for i, c in sorted(doubtful)[:10])
                        + (" ..." if len(doubtful) > 10 else ""), err=True)
         for idx, err in sorted(failed):
             click.echo(f"fmatch: error: pair {idx + 1} ({todo[idx][0]} {todo[idx][1]}): {err}", err=True)
@@ -488,7 +508,7 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     for p in (out, root + "_ba" + ext if both else None, fmap, view_page, coverage_out):
         if p:
             check_writable(p)  # before the work, and so that no output is left without the others
-    matcher = Matcher(**kwargs)
+    matcher = _check_pose_keys(Matcher(**kwargs), keys)
     with _console().status("matching", spinner="dots") if not quiet else _nullcontext():
         res = matcher.match(meshes[0], meshes[1], both=both or bool(view_page), partial=partial,
                             coverage=True if coverage_out else None)
@@ -498,7 +518,6 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
         write_map(coverage_out, res.coverage_b.astype(np.int64))
         written.append(coverage_out)
     if both:
-        root, ext = os.path.splitext(out)
         write_map(root + "_ba" + ext, res.p2p_ba)
         written.append(root + "_ba" + ext)
     if fmap:
@@ -521,16 +540,29 @@ def match(meshes, out, model, method, tta, tta_scope, refine, feature_weight, co
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     elif not quiet:
-        tta = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
-               if res.info.get("tta_steps") else "")
+        tta_text = (f", TTA {res.info['tta_steps']} steps of {res.info['tta_scope']} ({res.info['tta_stop']})"
+                    if res.info.get("tta_steps") else "")
         if res.info.get("tta_kept") == "trained":
-            tta += ", the trained weights' map kept (less distorted)"
+            tta_text += ", the trained weights' map kept (less distorted)"
         placed = ", A placed on B rigidly" if res.info.get("rigid", {}).get("used") else \
             ", A's largest piece placed on B" if res.info.get("anchored", {}).get("used") else ""
         _console().print(f"wrote {', '.join(written)} ({res.info['vertices_a']} -> {res.info['vertices_b']} vertices, "
-                         f"{res.seconds['total']:.2f} s{tta}{placed}, confidence {res.info['confidence']:.2f})")
-    if not quiet and res.info["confidence"] < LOW_CONFIDENCE:
-        click.echo(low_confidence_warning(res.info), err=True)
+                         f"{res.seconds['total']:.2f} s{tta_text}{placed}, confidence {res.info['confidence']:.2f})")
+    if not quiet and res.info["confidence"] < settings.confidence.low:
+        click.echo(low_confidence_warning(res.info, settings.confidence.low), err=True)
+
+
+def _check_pose_keys(matcher, keys):
+    """The matcher, after refusing pose.* settings where no model it may use takes coordinates."""
+    from .pose import uses_pose
+
+    pose_keys = sorted(k for k in keys if k.startswith("pose."))
+    if pose_keys and matcher.method == "network":
+        models = list(matcher.models.values()) + list(matcher.partial_models.values())
+        if not any(uses_pose(m) for m in models):
+            raise click.UsageError(f"{', '.join(pose_keys)}: the model takes no coordinates (WKS input), "
+                                   "so pose settings cannot take effect")
+    return matcher
 
 
 def _match_view(path, meshes, res):

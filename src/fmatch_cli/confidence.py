@@ -16,7 +16,7 @@ Residuals (each 0 for an isometry matched exactly, larger when the map is worse)
 
 The score is a logistic model of the log residuals, fitted on validation pairs of training
 shapes (docs/confidence.md): the chance that the map's mean geodesic error is below
-GOOD_ERROR (x100, unit area).
+settings.ConfidenceSettings.good_error (x100, unit area).
 """
 from __future__ import annotations
 
@@ -24,18 +24,14 @@ import math
 
 import numpy as np
 
-K_ORTHO = 50        # eigenfunctions of the orthogonality residual
-GOOD_ERROR = 5.0    # a map with a mean geodesic error x100 below this counts as good
-# logistic model over log(residual + floor): intercept, then one weight per residual; a missing
-# residual (no p2p_ba, a point cloud) takes the value a good map typically has
-FLOORS = dict(orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3)
-TYPICAL = dict(orthogonality=0.3, area=0.2, bijectivity=0.01, orientation=0.01)
-INTERCEPT = -6.869  # fitted by bench/confidence.py --split val (docs/confidence.md)
-WEIGHTS = dict(orthogonality=-0.956, area=0.0, bijectivity=-0.445, orientation=-1.394)
-LOW_CONFIDENCE = 0.5  # fmatch match warns below this
+from .settings import DEFAULTS, ConfidenceSettings
+
+NAMES = ("orthogonality", "area", "bijectivity", "orientation")  # the residuals, in the model's order
+_S = DEFAULTS.confidence  # the fitted model and its threshold: settings.ConfidenceSettings
+LOW_CONFIDENCE = _S.low  # the default warning threshold (settings: confidence.low)
 
 
-def orthogonality(evecs_a, mass_a, evecs_b, p2p_ab, k: int = K_ORTHO) -> float:
+def orthogonality(evecs_a, mass_a, evecs_b, p2p_ab, k: int = _S.k_ortho) -> float:
     """||C^T C - I||_F / sqrt(k), C_ba (k, k) = Phi_a^T M_a Phi_b[p2p_ab] (M-orthonormal bases)."""
     k = int(min(k, evecs_a.shape[1], evecs_b.shape[1]))
     C = (evecs_a[:, :k] * mass_a[:, None]).T @ evecs_b[p2p_ab, :k]
@@ -75,18 +71,20 @@ def orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab) -> float | None:
     return float(area_a[proper & (side < 0)].sum() / total)
 
 
-def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, p2p_ab, p2p_ba=None) -> dict:
+def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, p2p_ab, p2p_ba=None,
+              k_ortho: int = _S.k_ortho) -> dict:
     """All four residuals of the map p2p_ab (and p2p_ba when given; else bijectivity is None)."""
     p2p_ab = np.asarray(p2p_ab, dtype=np.int64)
-    return dict(orthogonality=orthogonality(evecs_a, mass_a, evecs_b, p2p_ab),
+    return dict(orthogonality=orthogonality(evecs_a, mass_a, evecs_b, p2p_ab, k_ortho),
                 area=area_distortion(mass_a, mass_b, p2p_ab),
                 bijectivity=None if p2p_ba is None else bijectivity(xyz_a, mass_a, p2p_ab, np.asarray(p2p_ba)),
                 orientation=orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab))
 
 
-def features(res: dict) -> np.ndarray:
-    """The logistic model's inputs: log(residual + floor), TYPICAL where a residual is missing."""
-    return np.array([math.log((TYPICAL[n] if res.get(n) is None else res[n]) + FLOORS[n]) for n in WEIGHTS])
+def features(res: dict, cfg: ConfidenceSettings = _S) -> np.ndarray:
+    """The logistic model's inputs: log(residual + floor), cfg.typical where a residual is missing
+    (no p2p_ba, a point cloud: the value a good map typically has)."""
+    return np.array([math.log((cfg.typical[n] if res.get(n) is None else res[n]) + cfg.floors[n]) for n in NAMES])
 
 
 def shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
@@ -95,16 +93,26 @@ def shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
                      shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
 
 
-def score(res: dict, intercept: float | None = None, weights=None) -> float:
-    """Confidence in [0, 1] from residuals (the logistic model; weights as WEIGHTS' order)."""
-    w = np.array(list(WEIGHTS.values()) if weights is None else weights, dtype=np.float64)
-    z = (INTERCEPT if intercept is None else intercept) + float(features(res) @ w)
+def score(res: dict, intercept: float | None = None, weights=None, cfg: ConfidenceSettings = _S) -> float:
+    """Confidence in [0, 1] from residuals (the logistic model of cfg; weights, in NAMES' order,
+    and intercept replace its fit where given)."""
+    w = np.array([cfg.weights[n] for n in NAMES] if weights is None else weights, dtype=np.float64)
+    z = (cfg.intercept if intercept is None else intercept) + float(features(res, cfg) @ w)
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
 
 
-def low_confidence_warning(info: dict) -> str:
-    """The one stderr line fmatch match prints for a map below LOW_CONFIDENCE (info: MatchResult.info)."""
+def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None, cfg: ConfidenceSettings = _S) -> dict:
+    """info entries for the map p2p_ab (cleaned vertices; p2p_ba when computed) between two
+    spectral.SpectralShape: confidence in [0, 1] and the raw residuals."""
+    res = residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
+                    shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba, k_ortho=cfg.k_ortho)
+    return dict(confidence=round(score(res, cfg=cfg), 4),
+                residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
+
+
+def low_confidence_warning(info: dict, low: float = LOW_CONFIDENCE) -> str:
+    """The one stderr line fmatch match prints for a map below `low` (info: MatchResult.info)."""
     res = info.get("residuals", {})
     worst = ", ".join(f"{n} {v:.3g}" for n, v in res.items() if v is not None)
-    return (f"fmatch: warning: low confidence in this map ({info['confidence']:.2f} < {LOW_CONFIDENCE}): "
+    return (f"fmatch: warning: low confidence in this map ({info['confidence']:.2f} < {low}): "
             f"parts of A are probably matched to the wrong region of B (residuals: {worst}; docs/confidence.md)")

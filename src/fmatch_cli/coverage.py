@@ -18,8 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-FACTOR = 2.5
-MIN_PIECE = 0.05
+from .settings import DEFAULTS
 
 
 def vertex_areas(verts, faces) -> np.ndarray:
@@ -69,8 +68,8 @@ def _within(verts_b, graph_b, sources, targets, r) -> np.ndarray:
     return np.isfinite(d[targets])
 
 
-def coverage_mask(p2p_ab, verts_b, faces_b, area_fraction: float | None = None, factor: float = FACTOR,
-                  min_piece: float = MIN_PIECE) -> np.ndarray:
+def coverage_mask(p2p_ab, verts_b, faces_b, area_fraction: float | None = None, factor: float = DEFAULTS.coverage.factor,
+                  min_piece: float = DEFAULTS.coverage.min_piece) -> np.ndarray:
     """(n_b,) bool: the vertices of B that A covers under p2p_ab (for each vertex of A a
     vertex of B): the core around the vertices hit, grown to `area_fraction` of B's area
     where given (module docstring)."""

@@ -18,6 +18,12 @@ class FmatchError(Exception):
     exit_code = EXIT_BAD_INPUT
 
 
+class UsageError(FmatchError):
+    """Options or settings that cannot take effect together (exit 2, as click's usage errors)."""
+
+    exit_code = 2
+
+
 class InputError(FmatchError):
     """Bad input data: a mesh, map or ground-truth file."""
 

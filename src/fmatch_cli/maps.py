@@ -10,11 +10,7 @@ import numpy as np
 import torch
 
 from .nn.fmap_solver import _RowSolve
-
-
-MAX_TARGETS = 20000  # searches into a larger shape start from a subset of this size and descend
-SINKHORN_EPS = 0.3  # entropy of the final assignment, times the median nearest squared distance
-SINKHORN_ITERS = 30
+from .settings import DEFAULTS
 
 
 def _chunk(n_cols: int, budget: int = 1 << 22) -> int:
@@ -109,7 +105,7 @@ def _scatter_argmax(x: torch.Tensor, index: torch.Tensor, other: torch.Tensor, n
 
 
 def sinkhorn_maps(points_a: torch.Tensor, points_b: torch.Tensor, mass_a: torch.Tensor, mass_b: torch.Tensor,
-                  eps_scale: float = SINKHORN_EPS, iters: int = SINKHORN_ITERS, k_nn: int = 32):
+                  eps_scale: float = DEFAULTS.refine.transport_eps, iters: int = DEFAULTS.refine.transport_iters, k_nn: int = 32):
     """(p2p_ab, p2p_ba): the largest entry of each row and each column of the entropic optimal
     transport plan between A and B (marginals: the vertex areas) for the cost |a - b|^2,
     restricted to candidate pairs (candidate_pairs). Unlike nearest neighbours, the plan
@@ -173,7 +169,7 @@ def target_subset(n_b: int, faces_b, max_targets: int) -> torch.Tensor | None:
 
 
 def fmap_to_p2p(C_ba: torch.Tensor, evecs_a: torch.Tensor, evecs_b: torch.Tensor, faces_b=None,
-                max_targets: int = MAX_TARGETS, nbrs: torch.Tensor | None = None,
+                max_targets: int = DEFAULTS.refine.max_targets, nbrs: torch.Tensor | None = None,
                 emb_a: torch.Tensor | None = None, emb_b: torch.Tensor | None = None) -> torch.Tensor:
     """p2p_ab from C_ba: Pi_ab Phi_b = Phi_a C_ba, so vertex a goes to the vertex b whose
     spectral embedding Phi_b[b] is nearest to (Phi_a C_ba)[a].
@@ -198,7 +194,7 @@ def spectral_points(C_ba, evecs_a, evecs_b, emb_a=None, emb_b=None):
     return query, base
 
 
-def search(query, base, faces_b=None, max_targets: int = MAX_TARGETS, nbrs=None) -> torch.Tensor:
+def search(query, base, faces_b=None, max_targets: int = DEFAULTS.refine.max_targets, nbrs=None) -> torch.Tensor:
     """Nearest row of base (n_b, d) for each row of query; for a base larger than max_targets
     (with faces_b), over a fixed random subset, then a greedy descent over B's edges."""
     n_b = base.shape[0]
@@ -267,7 +263,7 @@ def laplacian_fmap(desc_a, desc_b, evals_a, evals_b, evecs_trans_a, evecs_trans_
 
 
 def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, step: int = 5,
-            faces_b=None, max_targets: int = MAX_TARGETS, emb_a=None, emb_b=None):
+            faces_b=None, max_targets: int = DEFAULTS.refine.max_targets, emb_a=None, emb_b=None):
     """ZoomOut (Melzi et al. 2019): alternate p2p and fmap while growing k. Returns (p2p_ab, C_ba).
     faces_b, max_targets, emb_a, emb_b: as fmap_to_p2p (a large B; extra coordinates in every search)."""
     k = C_ba.shape[0]
@@ -282,8 +278,9 @@ def zoomout(C_ba: torch.Tensor, evecs_a, evecs_b, evecs_trans_a, k_final: int, s
 
 
 def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b, k_start: int, k_final: int,
-                 step: int = 80, faces_a=None, faces_b=None, max_targets: int = MAX_TARGETS,
-                 emb_a=None, emb_b=None, mass_a=None, mass_b=None, transport_every: bool = False):
+                 step: int = 80, faces_a=None, faces_b=None, max_targets: int = DEFAULTS.refine.max_targets,
+                 emb_a=None, emb_b=None, mass_a=None, mass_b=None, transport_every: bool = False,
+                 transport=(DEFAULTS.refine.transport_eps, DEFAULTS.refine.transport_iters)):
     """Bidirectional ZoomOut from both point maps. At each size k (k_start, k_start + step, ...,
     k_final) the maps' functional maps, C_ba from p2p_ab and C_ab from p2p_ba, are averaged to
     C_ba = (C_ba + C_ab^T) / 2 (on an isometry both are orthogonal and C_ab = C_ba^T), and the
@@ -294,6 +291,7 @@ def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b,
     plan between the final points (sinkhorn_maps) instead of nearest neighbours (not for
     shapes over max_targets); with transport_every, the maps at every size are (Sinkhorn
     ZoomOut: each functional map is fitted to maps that spread A's area evenly over B).
+    transport: the plan's (eps_scale, iters) (sinkhorn_maps).
     Returns (p2p_ab, p2p_ba, C_ba (k_final, k_final))."""
     n_a, n_b = evecs_a.shape[0], evecs_b.shape[0]
     large_a, large_b = searches_subset(n_a, faces_a, max_targets), searches_subset(n_b, faces_b, max_targets)
@@ -308,7 +306,7 @@ def zoomout_both(p2p_ab, p2p_ba, evecs_a, evecs_b, evecs_trans_a, evecs_trans_b,
             p2p_ab = search(points_a, points_b, faces_b, max_targets, nbrs_b)
             p2p_ba = search(points_b, points_a, faces_a, max_targets, nbrs_a)
         elif mass_a is not None and (k >= k_final or transport_every):
-            p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, mass_a, mass_b)
+            p2p_ab, p2p_ba = sinkhorn_maps(points_a, points_b, mass_a, mass_b, *transport)
         else:
             p2p_ab, p2p_ba = nn_query_both(points_a, points_b)
         if k >= k_final:

@@ -15,13 +15,13 @@ import torch
 
 from .losses import pair_loss, sample_shape
 from .pose import best_pose, uses_pose
+from .settings import DEFAULTS
 
-AUTO = "auto"
-SAMPLE = 1000
+AUTO = "auto"  # the --model value that chooses per pair
 
 
 @torch.no_grad()
-def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE, seed: int = 0,
+def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAULTS.model_choice.sample, seed: int = 0,
                any_up_a: bool = False) -> dict:
     """{name: (loss, ops_a, ops_b, pose)}: each model's unsupervised loss on the pair A, B
     (module docstring) and the shapes as that model sees them. For a canonical-pose model
@@ -46,17 +46,18 @@ def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE,
     return out
 
 
-def pair_losses(models: dict, ops_a, ops_b, partial_a=None, sample: int = SAMPLE, seed: int = 0) -> dict:
+def pair_losses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAULTS.model_choice.sample, seed: int = 0) -> dict:
     """{name: unsupervised loss of that model on the pair A, B} (pair_poses)."""
     return {n: v[0] for n, v in pair_poses(models, ops_a, ops_b, partial_a, sample, seed).items()}
 
 
-def choose_model(models: dict, ops_a, ops_b, partial_a=None, any_up_a: bool = False) -> tuple:
+def choose_model(models: dict, ops_a, ops_b, partial_a=None, any_up_a: bool = False,
+                 sample: int = DEFAULTS.model_choice.sample) -> tuple:
     """(name, {name: loss} or None, ops_a, ops_b, pose): the model with the lowest pair loss
     and the shapes as it sees them (pair_poses). One model without a pose to choose is taken
     as it is, with no losses computed."""
     if len(models) == 1 and not uses_pose(next(iter(models.values()))):
         return next(iter(models)), None, ops_a, ops_b, None
-    scored = pair_poses(models, ops_a, ops_b, partial_a, any_up_a=any_up_a)
+    scored = pair_poses(models, ops_a, ops_b, partial_a, sample, any_up_a=any_up_a)
     name = min(scored, key=lambda n: scored[n][0])
     return (name, {n: v[0] for n, v in scored.items()}) + scored[name][1:]

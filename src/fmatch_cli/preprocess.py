@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import multiprocessing
+import os
 import time
 import traceback
 import warnings
@@ -9,17 +10,45 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from .cache import SpectralCache
 from .errors import FmatchError, InputError
-from .mesh import Mesh, load_mesh
+from .mesh import Mesh, load_mesh, validate
 from .spectral import SpectralShape
 
 
-def load_shape(path, k: int = 200, cache_dir: str | None = None) -> tuple[Mesh, SpectralShape, bool]:
-    """Read, validate and preprocess one mesh; returns (mesh, spectral, cache_hit).
+def read_input(source, name: str | None = None) -> Mesh:
+    """A validated Mesh of a mesh file path, a trimesh.Trimesh (anything with .vertices and
+    .faces), a (vertices (n, 3), faces (m, 3)) pair or vertices (n, 3) alone (a point cloud).
+    name: how messages call an in-memory shape [default: 'mesh']."""
+    import numpy as np
+
+    if isinstance(source, (str, os.PathLike)):
+        return load_mesh(source)
+    label = name or "mesh"
+    if hasattr(source, "vertices") and hasattr(source, "faces"):
+        verts, faces = source.vertices, source.faces
+    elif isinstance(source, (tuple, list)) and len(source) == 2:
+        verts, faces = source
+    else:
+        verts, faces = source, np.zeros((0, 3), dtype=np.int64)
+    try:
+        verts = np.asarray(verts, dtype=np.float64)
+        faces = np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces)
+    except (TypeError, ValueError):
+        raise InputError(f"{label}: expected a path, a trimesh.Trimesh, (vertices, faces) or vertices (n, 3)") from None
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer)):
+        raise InputError(f"{label}: faces must be an (m, 3) array of vertex indices (triangles)")
+    return validate(label, verts, faces)
+
+
+def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | None = None
+               ) -> tuple[Mesh, SpectralShape, bool]:
+    """Read, validate and preprocess one shape (read_input: a path or an in-memory mesh);
+    returns (mesh, spectral, cache_hit).
 
     The mesh's repair warnings are issued with `warnings.warn` (prefixed by the path).
-    InputError when the file is bad or has no more than k usable vertices.
+    InputError when the input is bad or has no more than k usable vertices.
     """
-    mesh = load_mesh(path)
+    mesh = read_input(source, name)
+    path = mesh.path
     if mesh.n_vertices <= k:
         raise InputError(f"{path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
                          f"are needed for k={k} eigenfunctions (use a smaller --k)")

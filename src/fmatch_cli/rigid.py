@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .axiomatic import farthest_points
+from .settings import DEFAULTS
 
 
 @dataclass
@@ -105,12 +106,10 @@ def icp(X_a: np.ndarray, tree_b: cKDTree, R: np.ndarray, t: np.ndarray, normals_
     return (R[0], t[0], dist[0]) if one else (R, t, dist)
 
 
-# ICP rounds of register_part: (points of A, iterations, starts kept for the next round)
-ROUNDS = ((200, 10, 24), (400, 20, 4), (2000, 50, 1))
 
 
 def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: tuple = (),
-                  enough: float | None = None, rounds=ROUNDS, keep: float = 0.9, share: float = 0.5) -> RigidFit:
+                  enough: float | None = None, rounds=None, keep: float = 0.9, share: float = 0.5) -> RigidFit:
     """The best rigid fit of the points X_a (n_a, 3) onto the vertices X_b (n_b, 3), from the
     starts {name: (R, t)}: in each round (points, iterations, kept)
     ICP (trimmed to the share `keep` nearest pairs) runs from every remaining start on that many
@@ -120,6 +119,7 @@ def register_part(X_a: np.ndarray, X_b: np.ndarray, starts: dict, more: tuple = 
     (and its fit kept where its residual is lower) unless the best fit so far already has a
     residual below `enough`. keep 0.5, share 0.4: the motion that
     brings the largest piece of A onto B (a torso, where the limbs are posed otherwise)."""
+    rounds = tuple(map(tuple, DEFAULTS.partial.rigid_rounds if rounds is None else rounds))
     tree_b = cKDTree(X_b)
     normals_b, spacing_b = normals_of(X_b, tree_b), vertex_spacing(X_b, tree_b)
     order = np.random.default_rng(0).permutation(len(X_a))

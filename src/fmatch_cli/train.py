@@ -141,7 +141,7 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
     processes of a run share the work, then all read the whole pool); returns [].
     min_area: the smallest share of its shape's area a part keeps (partial_shapes.partial_shape)."""
     from .cache import SpectralCache
-    from .match import mesh_area
+    from .matching.partial import mesh_area
     from .mesh import validate
     from .partial_shapes import partial_shape
 
@@ -207,7 +207,7 @@ class Validator:
         """Each pair's mean geodesic error x100, in the order of the pairs."""
         from .evaluate import geodesic_errors
         from .maps import to_original
-        from .match import coord_weight_for, network_p2p
+        from .matching.network_map import coord_weight_for, network_p2p
 
         model.eval()
         errs = []

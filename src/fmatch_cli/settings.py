@@ -1,0 +1,346 @@
+"""Every tuned value of inference, in one typed tree.
+
+`Settings()` is what `fmatch match` runs with. Each field's comment says what it is and on which
+validation data it was chosen (validation pairs of *training* shapes only; docs/defaults.md and
+experiments/ have the tables). The CLI reads its defaults from here, `--set section.key=VALUE`
+and `--config FILE.toml` override fields, and `--print-config` prints the effective tree.
+
+This module is a leaf: it imports nothing of the package but errors.py, so any layer may read
+its defaults.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+
+from .errors import UsageError
+
+
+@dataclass
+class RefineSettings:
+    """The network map's refinement: ZoomOut with the features joined to the spectral embedding."""
+
+    start: int = 40                # eigenfunctions ZoomOut starts from (0: feature nearest neighbours); faust_train/smal_train, docs/defaults.md
+    step: int = 80                 # eigenfunctions added per iteration (40, 120, 200); same validation
+    feature_weight: float = 6.0    # features' weight in the searches (0: plain ZoomOut); same validation
+    feature_axes: int = 32         # the features' principal axes joined to the embedding; same validation
+    both_ways: bool = True         # refine A -> B and B -> A from one averaged map (full pairs up to max_targets); same validation
+    transport: bool = True         # the both-ways refinement ends with the entropic transport plan; same validation
+    transport_eps: float = 0.3     # the plan's entropy, times the median nearest squared distance; chosen with `transport`
+    transport_iters: int = 30      # its Sinkhorn iterations; chosen with `transport`
+    max_targets: int = 20000       # larger shapes are searched from a subset and over edges (cost bound, not accuracy)
+
+
+@dataclass
+class PoseSettings:
+    """Coordinate-input (canonical-pose) models: coordinates in the map's searches (docs/pose.md)."""
+
+    coord_weight: float = 1.0      # canonical-pose coordinates in the searches; held-out SMAL_r training shapes
+    deform: bool = True            # the deformation refinement, full pairs up to refine.max_targets vertices
+    deform_stages: list = field(default_factory=lambda: [[30, 128.0], [100, 256.0]])  # (eigenfunctions of the displacement, coordinate weight) per stage; 20 SMAL_r training pairs
+    partial_deform: bool = False   # the deformation refinement for a partial A too; partial validation parts: too little gain
+    partial_any_up: bool = False   # a partial A's frames: any principal axis up, not only the second; partial validation parts
+
+
+@dataclass
+class TTASettings:
+    """Test-time adaptation (docs/tta.md). `fmatch match --tta auto` runs the adaptive rule:
+    a full pair's map of the trained weights at least `confident` is kept; a less confident
+    one adapts far_scope for doubtful_steps steps and, with `select`, the less distorted of
+    the two maps is written. Without the confidence test (confident none) the first loss
+    decides: below far_loss near_scope adapts up to max_steps, above it far_scope up to
+    far_max_steps, each stopping where the loss stops falling (window, min_drop)."""
+
+    scope: str = "last"            # weights a fixed `--tta N` adapts: last (output layer, solver), head (+ last block), all
+    sample: int = 1000             # vertices per shape in each step's loss; as in training
+    lr: float = 1e-3               # Adam's learning rate; the training's first rate
+    window: int = 3                # the plateau test's window (steps); faust_train/smal_train, docs/tta.md
+    min_drop: float = 0.02         # ... its smallest relative fall of the loss; same validation
+    max_steps: int = 30            # budget with near_scope; same validation
+    far_loss: float = 670.0        # first loss above which far_scope adapts (in-domain 56-595, out-of-domain 760-1310); same validation
+    far_scope: str = "head"        # scope far from training; smal_train with the FAUST model
+    far_max_steps: int = 60        # budget with far_scope; same validation
+    near_scope: str = "last"       # scope near training; faust_train/smal_train
+    confident: float | None = 0.5  # a full pair's map at least this confident is kept unadapted (none: no test); held-out SMAL_r training shapes
+    doubtful_steps: int = 60       # far_scope steps after a map below `confident`; same validation
+    select: bool = True            # after a doubtful map keep the less distorted of the two; 13 doubtful maps of SMAL_r training pairs
+
+
+@dataclass
+class PartialSettings:
+    """A partial A (docs/partial.md): detection, rigid placement on B, the anchored map."""
+
+    area_ratio: float = 0.9        # an open A under this share of B's area is partial; FAUST_r training cuts, docs/defaults.md
+    rigid: bool = True             # register A rigidly onto B; 60 cut and holed FAUST_r/SMAL_r training parts (bench/partial_val.py)
+    rigid_residual: float = 1.3    # the fit is trusted below this residual (B's vertex spacings); same 60 parts
+    rigid_weight: float = 256.0    # then the placed coordinates' weight in the searches; same 60 parts
+    rigid_enough: float = 0.5      # below this residual from the map's starts no rotations are tried; same 60 parts
+    rigid_positions: int = 16      # then the cube's 24 turns at this many places over B (0: not); same 60 parts
+    rigid_rounds: list = field(default_factory=lambda: [[200, 10, 24], [400, 20, 4], [2000, 50, 1]])  # ICP rounds (points, iterations, starts kept); cost bound, same 60 parts
+    anchored: bool = True          # where A is not placed: its largest piece placed and the rest matched by anchors; same 60 parts
+    anchored_keep: float = 0.5     # the piece's fit trimmed to this share of A; same 60 parts
+    anchored_share: float = 0.4    # ... and scored by this quantile of its distances; same 60 parts
+    anchored_positions: int = 16   # the piece searched again from this many places over B (0: not); same 60 parts
+    anchored_distortion: float = 0.5   # kept where its distortion is under this times the network map's; same 60 parts
+    anchored_orientation: float = 0.25  # ... and under this share of A turns over; same 60 parts
+    anchored_spread: int = 32      # a kept map matched again from this many anchors over all of A (0: not); same 60 parts
+    anchored_zoom: list = field(default_factory=lambda: [20, 100])  # then one-way ZoomOut over these eigenfunctions; same 60 parts
+    anchors: int = 16              # anchors on the placed piece; same 60 parts
+    piece_distance: float = 1.0    # a point of A within this many B spacings of B belongs to the piece; same 60 parts
+    anchor_distance: float = 0.5   # anchors preferred among the piece's points closer than this; same 60 parts
+    distortion_sources: int = 48   # farthest points of A the geodesic distortion is measured from; same 60 parts
+    consistency_samples: int = 300  # points of A tested for mutual-distance agreement (spread pass); same 60 parts
+    consistency_budget: float = 6e6  # ... fewer on large shapes: samples x (n_a + n_b) at most (cost bound)
+    consistency_min: int = 50      # ... and none (no spread pass) below this many (cost bound)
+    consistency_tolerance: float = 0.1  # agreement: distances within this share of A's mean distance; same 60 parts
+    graph_neighbours: int = 8      # a point cloud's graph: each point to its nearest this many
+
+
+@dataclass
+class ConfidenceSettings:
+    """The map's confidence: a logistic model of four residuals (docs/confidence.md)."""
+
+    low: float = 0.5               # `fmatch match` warns below this
+    good_error: float = 5.0        # the model's "good map": mean geodesic error x100 below this
+    k_ortho: int = 50              # eigenfunctions of the orthogonality residual; bench/confidence.py --split val
+    intercept: float = -6.869      # fitted by bench/confidence.py --split val (validation pairs of training shapes)
+    weights: dict = field(default_factory=lambda: dict(orthogonality=-0.956, area=0.0, bijectivity=-0.445,
+                                                       orientation=-1.394))  # same fit
+    floors: dict = field(default_factory=lambda: dict(orthogonality=1e-2, area=1e-2, bijectivity=1e-3,
+                                                      orientation=1e-3))  # log(residual + floor); same fit
+    typical: dict = field(default_factory=lambda: dict(orthogonality=0.3, area=0.2, bijectivity=0.01,
+                                                       orientation=0.01))  # a residual that cannot be computed; same fit
+
+
+@dataclass
+class CoverageSettings:
+    """The region of B a partial A covers (docs/partial.md)."""
+
+    factor: float = 2.5            # B's vertices within this many spacings of an image; bench/coverage.py on training parts
+    min_piece: float = 0.05        # covered pieces under this share of the region are dropped; same validation
+
+
+@dataclass
+class ModelChoiceSettings:
+    """`--model auto`: the shipped model with the lowest unsupervised loss on the pair (docs/model-choice.md)."""
+
+    sample: int = 1000             # vertices per shape in the loss; as TTA's
+
+
+@dataclass
+class AxiomaticSettings:
+    """`--method zoomout`: WKS + the BCICP energy + ZoomOut, several starts (docs/axiomatic.md);
+    chosen on FAUST_r validation pairs of training shapes (bench/val_pairs/faust_zoomout.txt)."""
+
+    k0: int = 30                   # size of a solved map; 10 validation pairs
+    descriptors: int = 100         # WKS energies computed; 10 validation pairs
+    descriptor_step: int = 5       # every this-th kept; 10 validation pairs
+    wks_eigenpairs: int = 50       # eigenpairs the descriptors are built from; 10 validation pairs
+    weights: list = field(default_factory=lambda: [1.0, 1e-2, 1e-1, 1.0])  # descriptor, Laplacian, descriptor commutativity, orientation; 10 validation pairs
+    mask: str = "resolvent"        # the Laplacian commutativity's penalty; 10 validation pairs
+    lbfgs_iters: int = 300         # L-BFGS iterations per start
+    wide_eigenpairs: int = 128     # the wide energy's WKS eigenpairs; 60 validation pairs
+    wide_step: int = 2             # ... every this-th of its energies kept; 60 validation pairs
+    wide_weights: list = field(default_factory=lambda: [1.0, 0.1, 1.0, 1.0])  # ... its weights; 60 validation pairs
+    start_sizes: list = field(default_factory=lambda: [20, 25, 30, 35])  # sizes k0 of the starts; 60 validation pairs
+    start_weights: dict = field(default_factory=lambda: dict(orthogonality=1.0, area=1.0, bijectivity=1.0,
+                                                             orientation=0.25))  # residuals' weights ranking a pair's starts; 60 validation pairs
+    stop_score: float = 9.4        # starts stop at the first, from min_starts on, scoring this; 60 validation pairs
+    min_starts: int = 2            # same validation
+    k_final: int = 200             # ZoomOut's last size
+    zoom_step: int = 5             # eigenfunctions added per ZoomOut iteration; 10 validation pairs
+    samples: int = 1000            # farthest-point samples per shape for ZoomOut's sizes before the last
+    rezoom_start: int = 50         # the kept map's Sinkhorn ZoomOut from this many eigenfunctions; 60 validation pairs
+    rezoom_step: int = 20          # ... this many more each iteration; same validation
+
+
+@dataclass
+class Settings:
+    """The whole tree; `Settings()` is the default of `fmatch match`."""
+
+    refine: RefineSettings = field(default_factory=RefineSettings)
+    pose: PoseSettings = field(default_factory=PoseSettings)
+    tta: TTASettings = field(default_factory=TTASettings)
+    partial: PartialSettings = field(default_factory=PartialSettings)
+    confidence: ConfidenceSettings = field(default_factory=ConfidenceSettings)
+    coverage: CoverageSettings = field(default_factory=CoverageSettings)
+    model_choice: ModelChoiceSettings = field(default_factory=ModelChoiceSettings)
+    axiomatic: AxiomaticSettings = field(default_factory=AxiomaticSettings)
+
+    def replace(self, **values) -> "Settings":
+        """A copy with dotted keys replaced: replace(**{"refine.start": 20})."""
+        return with_values(self, values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        """The tree as TOML, one table per section (a `none` value as a comment)."""
+        lines = []
+        for sec in fields(self):
+            lines.append(f"[{sec.name}]")
+            for f in fields(getattr(self, sec.name)):
+                value = getattr(getattr(self, sec.name), f.name)
+                lines.append(f"# {f.name} = none" if value is None else f"{f.name} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+DEFAULTS = Settings()
+SECTIONS = {f.name: f.type for f in fields(Settings)}
+
+
+def keys(settings: Settings = DEFAULTS) -> list[str]:
+    """Every dotted key, 'section.field'."""
+    return [f"{s.name}.{f.name}" for s in fields(settings) for f in fields(getattr(settings, s.name))]
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(value)
+
+
+def _coerce(key: str, old, value):
+    """value (parsed) checked against the type of the field's default `old`."""
+    if isinstance(old, bool):
+        if isinstance(value, bool):
+            return value
+    elif isinstance(old, int) and not isinstance(old, bool):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif isinstance(old, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(old, str):
+        if isinstance(value, str):
+            return value
+    elif isinstance(old, (list, dict)):
+        if isinstance(value, type(old)):
+            return value
+    kind = {"bool": "boolean (true/false)", "int": "whole number", "float": "number", "str": "string",
+            "list": "list", "dict": "table"}[type(old).__name__]
+    raise UsageError(f"setting {key}: {value!r} is not a {kind}")
+
+
+def parse_value(text: str):
+    """A --set value: a TOML value (1, 0.5, true, [20, 100], "all"), a bare word as a string,
+    'none' as None."""
+    if text.strip().lower() in ("none", "null"):
+        return None
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        tomllib = None
+    if tomllib is not None:
+        try:
+            return tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            return text
+    try:
+        return json.loads(text.replace("'", '"'))
+    except ValueError:
+        return text
+
+
+def with_values(settings: Settings, values: dict) -> Settings:
+    """A copy of settings with the dotted keys of `values` replaced, each checked: an unknown
+    key or a value of another type is a UsageError."""
+    out = dataclasses.replace(settings, **{s.name: dataclasses.replace(getattr(settings, s.name))
+                                            for s in fields(settings)})
+    for key, value in values.items():
+        section, _, name = key.partition(".")
+        sec = getattr(out, section, None) if section in SECTIONS else None
+        if sec is None or name not in {f.name for f in fields(sec)}:
+            known = ", ".join(SECTIONS) if sec is None else ", ".join(f.name for f in fields(sec))
+            raise UsageError(f"unknown setting '{key}' ({'sections' if sec is None else section}: {known})")
+        default = getattr(getattr(DEFAULTS, section), name)
+        if value is None:
+            if "None" not in str(next(f.type for f in fields(sec) if f.name == name)):
+                raise UsageError(f"setting {key}: 'none' is not allowed")
+            setattr(sec, name, None)
+            continue
+        setattr(sec, name, _coerce(key, default, value))
+    return out
+
+
+def parse_assignments(items) -> dict:
+    """--set KEY=VALUE items -> {key: value}."""
+    out = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq or not key.strip():
+            raise UsageError(f"--set {item}: expected SECTION.KEY=VALUE (fmatch match --print-config lists them)")
+        out[key.strip()] = parse_value(text.strip())
+    return out
+
+
+def read_config(path: str) -> dict:
+    """A TOML file of [section] tables -> {dotted key: value}."""
+    from .errors import InputError
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        raise UsageError("--config needs Python 3.11 or newer (tomllib); use --set KEY=VALUE") from None
+    try:
+        with open(path, "rb") as fh:
+            tree = tomllib.load(fh)
+    except OSError as exc:
+        raise InputError(f"--config {path}: cannot read ({exc.strerror or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"--config {path}: not valid TOML ({exc})") from None
+    out = {}
+    for section, table in tree.items():
+        if not isinstance(table, dict):
+            raise UsageError(f"--config {path}: '{section}' must be a [section] table")
+        out.update({f"{section}.{k}": v for k, v in table.items()})
+    return out
+
+
+def usage_conflicts(settings: Settings, given: set, method: str = "network", tta="auto") -> list[str]:
+    """Why the settings the user gave (`given`: dotted keys) cannot take effect together with
+    the method and TTA (messages; empty when they can). Coordinate settings on a model without
+    coordinates are checked where the model is known (cli._check_pose_keys)."""
+    problems = []
+    sections = lambda *names: sorted(k for k in given if k.split(".")[0] in names)
+    if method == "zoomout":
+        unused = [k for k in sections("refine", "pose", "tta", "model_choice") if k != "refine.max_targets"]
+        if unused:
+            problems.append(f"{', '.join(unused)}: not used by --method zoomout (no network)")
+    else:
+        if sections("axiomatic"):
+            problems.append(f"{', '.join(sections('axiomatic'))}: used only by --method zoomout")
+        rule = sorted(k for k in sections("tta") if k not in ("tta.scope", "tta.sample", "tta.lr"))
+        if tta == "auto" and "tta.scope" in given:
+            problems.append("tta.scope: the scope of a fixed --tta N; --tta auto chooses its own (tta.near_scope, "
+                            "tta.far_scope)")
+        if tta != "auto" and rule:
+            problems.append(f"{', '.join(rule)}: settings of --tta auto's rule, not used with --tta {tta}")
+        if tta == 0 and {"tta.scope", "tta.sample", "tta.lr"} & given:
+            problems.append("tta settings: --tta 0 adapts nothing")
+        if "refine.transport" in given and not settings.refine.both_ways:
+            problems.append("refine.transport: ends the both-ways refinement, which refine.both_ways=false turns off")
+        if settings.refine.start == 0:
+            unused = [k for k in sections("refine") if k not in ("refine.start", "refine.max_targets")]
+            if unused:
+                problems.append(f"{', '.join(unused)}: settings of the refinement, which refine.start=0 turns off")
+        if "pose.deform_stages" in given and not settings.pose.deform:
+            problems.append("pose.deform_stages: the deformation refinement is off (pose.deform=false)")
+    if not settings.partial.rigid:
+        unused = [k for k in sections("partial") if k.startswith(("partial.rigid_", "partial.anchor"))]
+        if unused:
+            problems.append(f"{', '.join(unused)}: settings of the rigid placement and anchored map, which "
+                            "partial.rigid=false turns off")
+    elif not settings.partial.anchored:
+        unused = [k for k in sections("partial") if k.startswith("partial.anchored_")]
+        if unused:
+            problems.append(f"{', '.join(unused)}: settings of the anchored map, which partial.anchored=false turns off")
+    return problems
