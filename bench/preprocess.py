@@ -130,6 +130,15 @@ def run_child(path, k, hits):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def git_commit() -> str:
+    """The repository's HEAD commit (short), named in the section's first line."""
+    try:
+        out = subprocess.run(["git", "-C", REPO, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return "not recorded"
+    return out.stdout.strip() or "not recorded"
+
+
 def machine():
     cpu = platform.processor() or platform.machine()
     try:
@@ -198,7 +207,7 @@ def main():
             rows.append(row)
             print(json.dumps(row), flush=True)
     lines = ["## Preprocessing", "",
-             f"`{command}` ({time.strftime('%Y-%m-%d')}; {machine()}). One fresh process per run, "
+             f"`{command}` ({time.strftime('%Y-%m-%d')}, commit {git_commit()}; {machine()}). One fresh process per run, "
              f"empty cache: read + validate + spectral stage (k={args.k}) + cache write, as "
              f"`fmatch preprocess FILE`; median of {args.runs} runs (range); peak RSS = ru_maxrss of "
              "the run; cache hit = read + validate + load of the cached entry, median of 5 per run. "

@@ -209,8 +209,8 @@ def main():
 
 def write_markdown(results):
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
-             "(model load included), peak resident memory, one torch thread. Each row's command and CPU are "
-             "listed below the table; compare rows of one CPU only.", ""]
+             "(model load included), peak resident memory, one torch thread. Each row's command, CPU and the "
+             "commit it measured are listed below the table; compare rows of one CPU only.", ""]
     skip = ("vertices", "command", "note", "cpu", "commit")
     keys = list(dict.fromkeys(k for row in results.values() for k in row if k not in skip))
     lines.append("| mesh | vertices | " + " | ".join(keys) + " |")
