@@ -25,8 +25,11 @@ __all__ = ["Matcher", "MatchResult", "Settings", "load_model", "match", "__versi
 
 def __getattr__(name):
     """The API's names, imported on first use (the CLI's start-up does not load torch)."""
-    if name in ("Matcher", "MatchResult", "Settings", "load_model", "match"):
-        from . import api
+    import importlib
 
-        return getattr(api, name)
-    raise AttributeError(f"module 'fmatch_cli' has no attribute '{name}'")
+    if name in ("Matcher", "MatchResult", "Settings", "load_model", "match"):
+        return getattr(importlib.import_module(".api", __name__), name)
+    try:
+        return importlib.import_module(f".{name}", __name__)  # a submodule: fmatch_cli.cache, ...
+    except ModuleNotFoundError:
+        raise AttributeError(f"module 'fmatch_cli' has no attribute '{name}'") from None

@@ -433,7 +433,7 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
                                            ("--one-way", one_way), ("--nearest", nearest)) if value is not None}
     settings, keys = match_settings(config, assignments, flags)
     if print_config:
-        click.echo(settings.to_toml(), nl=False)
+        click.echo(settings.to_toml(comments=True), nl=False)
         return
     if method == "zoomout":
         network_only = [o for o in ("--model", "--tta") if o in given]

@@ -175,20 +175,65 @@ class Settings:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def to_toml(self) -> str:
-        """The tree as TOML, one table per section (a `none` value as a comment)."""
+    def to_toml(self, comments: bool = False) -> str:
+        """The tree as TOML, one table per section (a None value as "none"); with comments,
+        each field's comment from this file above it."""
+        notes = field_comments() if comments else {}
         lines = []
         for sec in fields(self):
             lines.append(f"[{sec.name}]")
             for f in fields(getattr(self, sec.name)):
                 value = getattr(getattr(self, sec.name), f.name)
-                lines.append(f"# {f.name} = none" if value is None else f"{f.name} = {_toml_value(value)}")
+                if f"{sec.name}.{f.name}" in notes:
+                    lines.append(f"# {notes[f'{sec.name}.{f.name}']}")
+                lines.append(f'{f.name} = "none"' if value is None else f"{f.name} = {_toml_value(value)}")
             lines.append("")
         return "\n".join(lines)
 
 
 DEFAULTS = Settings()
 SECTIONS = {f.name: f.type for f in fields(Settings)}
+
+
+def field_comments() -> dict:
+    """{dotted key: the comment beside its field in this file} (what it is, where it was chosen)."""
+    import inspect
+    import io
+    import tokenize
+
+    owner = {cls.__name__: name for name, cls in ((f.name, type(getattr(DEFAULTS, f.name))) for f in fields(Settings))}
+    out, section, name, depth = {}, None, None, 0
+    for tok in tokenize.generate_tokens(io.StringIO(inspect.getsource(inspect.getmodule(Settings))).readline):
+        if tok.type == tokenize.NAME and tok.start[1] == 0:
+            section = None
+        if tok.type == tokenize.NAME and tok.string in owner and tok.start[1] == 6:
+            section = owner[tok.string]
+        elif section and tok.type == tokenize.NAME and tok.start[1] == 4 and depth == 0:
+            name = tok.string
+        elif tok.type == tokenize.OP and tok.string in "([{":
+            depth += 1
+        elif tok.type == tokenize.OP and tok.string in ")]}":
+            depth -= 1
+        elif tok.type == tokenize.COMMENT and section and name:
+            out.setdefault(f"{section}.{name}", tok.string.lstrip("# ").strip())
+        elif tok.type == tokenize.NEWLINE:
+            name = None
+    return out
+
+
+def markdown_tables(settings: "Settings | None" = None) -> str:
+    """docs/cli.md's tables of every key: its default and its comment."""
+    settings, notes, out = settings or DEFAULTS, field_comments(), []
+    for sec in fields(settings):
+        obj = getattr(settings, sec.name)
+        out += [f"### `[{sec.name}]`", "", " ".join(type(obj).__doc__.split()), "",
+                "| key | default | what it is; where it was chosen |", "|---|---|---|"]
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            note = notes.get(f"{sec.name}.{f.name}", "").replace("|", "/")
+            out.append(f"| `{sec.name}.{f.name}` | `{'none' if value is None else _toml_value(value)}` | {note} |")
+        out.append("")
+    return "\n".join(out)
 
 
 def keys(settings: Settings = DEFAULTS) -> list[str]:
@@ -262,6 +307,8 @@ def with_values(settings: Settings, values: dict) -> Settings:
             known = ", ".join(SECTIONS) if sec is None else ", ".join(f.name for f in fields(sec))
             raise UsageError(f"unknown setting '{key}' ({'sections' if sec is None else section}: {known})")
         default = getattr(getattr(DEFAULTS, section), name)
+        if isinstance(value, str) and value.lower() == "none":  # TOML has no null
+            value = None
         if value is None:
             if "None" not in str(next(f.type for f in fields(sec) if f.name == name)):
                 raise UsageError(f"setting {key}: 'none' is not allowed")
