@@ -275,24 +275,11 @@ def _write_json(path, results) -> None:
     os.replace(tmp, path)
 
 
-def tta_policy(spec):
-    """match.TTAPolicy from 'KEY=VALUE,...' (None: the defaults)."""
-    import dataclasses
+def settings_of(items):
+    """settings.Settings with --set KEY=VALUE items applied (as fmatch match --set)."""
+    from fmatch_cli.settings import DEFAULTS, parse_assignments, with_values
 
-    from fmatch_cli.match import TTAPolicy
-
-    fields = {f.name: f.type for f in dataclasses.fields(TTAPolicy)}
-    kw = {}
-    for item in (spec.split(",") if spec else []):
-        key, value = item.split("=")
-        if fields[key] == "bool":
-            if value.lower() not in ("true", "false"):
-                sys.exit(f"--tta-policy {key}={value}: expected true or false")
-            kw[key] = value.lower() == "true"
-            continue
-        kw[key] = (value if fields[key] == "str" else None if value.lower() == "none" else
-                   int(value) if fields[key] == "int" else float(value))
-    return TTAPolicy(**kw)
+    return with_values(DEFAULTS, parse_assignments(items))
 
 
 def main():
@@ -300,8 +287,9 @@ def main():
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
     ap.add_argument("--datasets", default="faust,smal,shrec")
     ap.add_argument("--tta", default="auto", help="TTA row: 'auto' (the adaptive rule) or a fixed number of steps")
-    ap.add_argument("--tta-policy", default=None,
-                    help="with --tta auto: KEY=VALUE,... fields of match.TTAPolicy that differ from its defaults")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a setting that differs from its default, as fmatch match --set (repeatable; the rows "
+                         "say which)")
     ap.add_argument("--val", default=None,
                     help="a pairs file of training shapes (bench/val_pairs/*.txt): measure its pairs (all of them) "
                          "instead of a dataset's test pairs, into bench/results/validation.json; BENCHMARKS.md "
@@ -378,25 +366,24 @@ def main():
         pairs = subset(val_pairs(args.data, args.val) if args.val else dataset_pairs(args.data, ds), args.max_pairs)
         model = args.model or ("smal" if ds.startswith("smal") and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
+        settings, suffix = settings_of(args.set), f" ({', '.join(args.set)})" if args.set else ""
         rows = {}  # the rows measured now; the others stay as accuracy.json has them when this one ends
         print(f"{ds}: {len(pairs)} pairs, model {model}", flush=True)
         if "network" in methods:
             sub, label = part_of(pairs, f"fmatch ({model} model), no TTA", args.network_part)
-            rows[label] = dict(run(Matcher(model, tta=0, cache_dir=cache), sub, "no TTA"), command=cmd, commit=commit)
+            rows[label + suffix] = dict(run(Matcher(model, tta=0, cache_dir=cache, settings=settings), sub, "no TTA"),
+                                        command=cmd, commit=commit)
         if "tta" in methods and args.tta != 0 and args.tta_pairs > 0:
             sub, label = subset(pairs, args.tta_pairs), f"fmatch ({model} model), TTA {args.tta}"
-            policy = tta_policy(args.tta_policy)
-            if args.tta_policy:
-                label += f" ({args.tta_policy})"
-            sub, label = part_of(sub, label, args.tta_part)
+            sub, label = part_of(sub, label + suffix, args.tta_part)
             rows[label] = dict(
-                run(Matcher(model, tta=args.tta, cache_dir=cache, tta_policy=policy), sub, "TTA"), command=cmd,
+                run(Matcher(model, tta=args.tta, cache_dir=cache, settings=settings), sub, "TTA"), command=cmd,
                 commit=commit)
         if "zoomout" in methods and args.zoomout_pairs > 0:
             sub, label = subset(pairs, args.zoomout_pairs), ZOOMOUT_ROW
             sub, label = part_of(sub, label, args.zoomout_part)
-            rows[label] = dict(run(Matcher(method="zoomout", cache_dir=cache), sub, "zoomout"), command=cmd,
-                               commit=commit)
+            rows[label + suffix] = dict(run(Matcher(method="zoomout", cache_dir=cache, settings=settings), sub,
+                                            "zoomout"), command=cmd, commit=commit)
         if ds in PAPER and not args.val:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
         if ds in PAPER_ZOOMOUT and not args.val:

@@ -29,8 +29,8 @@ from accuracy import cpu_name, git_commit  # noqa: E402
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.io_maps import read_vertex_list  # noqa: E402
-from fmatch_cli import match as match_mod  # noqa: E402
 from fmatch_cli.match import Matcher  # noqa: E402
+from fmatch_cli.settings import DEFAULTS, parse_assignments, with_values  # noqa: E402
 from fmatch_cli.mesh import load_mesh  # noqa: E402
 from fmatch_cli.partial_shapes import partial_shape  # noqa: E402
 from fmatch_cli.rigid import random_rotation  # noqa: E402
@@ -103,6 +103,14 @@ def replay_rigid(results, thresholds, base="model auto, TTA 0, min area 0.2"):
     return out
 
 
+# this script's flags as the settings keys they set (settings.py)
+FLAG_SETTINGS = {"refine": ("refine.start", int), "coord_weight": ("pose.coord_weight", float),
+                 "any_up": ("pose.partial_any_up", lambda v: v == "1"), "deform": ("pose.partial_deform", lambda v: v == "1"),
+                 "rigid_weight": ("partial.rigid_weight", float), "anchored": ("partial.anchored", lambda v: v == "1"),
+                 "spread": ("partial.anchored_spread", int), "positions": ("partial.anchored_positions", int),
+                 "rigid_positions": ("partial.rigid_positions", int)}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
@@ -111,34 +119,36 @@ def main():
     ap.add_argument("--model", default="auto")
     ap.add_argument("--method", choices=("network", "zoomout"), default="network")
     ap.add_argument("--tta", default="0")
-    ap.add_argument("--refine", type=int, default=None, help="Matcher's refine [default: its default]")
+    ap.add_argument("--refine", type=int, default=None, help="refine.start [default: its default]")
     ap.add_argument("--label", default=None)
     ap.add_argument("--min-area", type=float, default=None,
                     help="smallest area share of a part, as fmatch train --partial-min-area [default: its default]")
     ap.add_argument("--coord-weight", type=float, default=None,
-                    help="Matcher's coord_weight, the coordinate prior of canonical-pose models [default: its default]")
+                    help="pose.coord_weight, the coordinate prior of canonical-pose models [default: its default]")
     ap.add_argument("--any-up", choices=("0", "1"), default=None,
-                    help="Matcher's partial_any_up: every principal axis of a part as up [default: its default]")
+                    help="pose.partial_any_up: every principal axis of a part as up [default: its default]")
     ap.add_argument("--deform", choices=("0", "1"), default=None,
-                    help="Matcher's partial_deform: the deformation refinement for the parts too [default: its default]")
+                    help="pose.partial_deform: the deformation refinement for the parts too [default: its default]")
     ap.add_argument("--target", choices=("other", "same", "subject"), default="other",
                     help="the full shape a part is matched to: another training shape, its own, or "
                          "another pose of its subject (partial_pairs)")
     ap.add_argument("--rotate", action="store_true", help="each part's file turned and moved at random")
     ap.add_argument("--rigid", type=float, default=None,
-                    help="Matcher's partial_rigid: the rigid registration's trust threshold, 0 off [default: its default]")
-    ap.add_argument("--rigid-weight", type=float, default=None, help="Matcher's rigid_weight [default: its default]")
+                    help="partial.rigid_residual: the rigid registration's trust threshold, 0 off (partial.rigid=false) [default: its default]")
+    ap.add_argument("--rigid-weight", type=float, default=None, help="partial.rigid_weight [default: its default]")
     ap.add_argument("--anchored", choices=("0", "1"), default=None,
-                    help="Matcher's partial_anchored: the anchored map of a part the registration does not place "
+                    help="partial.anchored: the anchored map of a part the registration does not place "
                          "[default: its default]")
     ap.add_argument("--spread", type=int, default=None,
-                    help="match.ANCHORED_SPREAD: anchors of the anchored map's second pass, 0 none [default: its default]")
+                    help="partial.anchored_spread: anchors of the anchored map's second pass, 0 none [default: its default]")
     ap.add_argument("--positions", type=int, default=None,
-                    help="match.ANCHORED_POSITIONS: places over B the piece's fit is searched again from, 0 none "
+                    help="partial.anchored_positions: places over B the piece's fit is searched again from, 0 none "
                          "[default: its default]")
     ap.add_argument("--rigid-positions", type=int, default=None,
-                    help="match.RIGID_POSITIONS: places over B the rigid registration also starts from, 0 none "
+                    help="partial.rigid_positions: places over B the rigid registration also starts from, 0 none "
                          "[default: its default]")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any setting, as fmatch match --set (repeatable; after the flags above)")
     ap.add_argument("--repeats", type=int, default=1,
                     help="match each part this many times; the seconds reported are the median")
     ap.add_argument("--replay-rigid", default=None, metavar="T1,T2,...",
@@ -156,30 +166,16 @@ def main():
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     tta = args.tta if args.tta == "auto" else int(args.tta)
-    opts = {} if args.refine is None else dict(refine=args.refine)
-    if args.coord_weight is not None:
-        opts["coord_weight"] = args.coord_weight
-    if args.any_up is not None:
-        opts["partial_any_up"] = args.any_up == "1"
-    if args.deform is not None:
-        opts["partial_deform"] = args.deform == "1"
-    if args.rigid is not None:
-        opts["partial_rigid"] = args.rigid
-    if args.rigid_weight is not None:
-        opts["rigid_weight"] = args.rigid_weight
-    if args.anchored is not None:
-        opts["partial_anchored"] = args.anchored == "1"
-    if args.spread is not None:
-        match_mod.ANCHORED_SPREAD = args.spread
-    if args.positions is not None:
-        match_mod.ANCHORED_POSITIONS = args.positions
-    if args.rigid_positions is not None:
-        match_mod.RIGID_POSITIONS = args.rigid_positions
+    values = {key: conv(getattr(args, flag)) for flag, (key, conv) in FLAG_SETTINGS.items()
+              if getattr(args, flag) is not None}
+    if args.rigid is not None:  # a trust threshold; 0 turns the registration off
+        values.update({"partial.rigid": False} if args.rigid == 0 else {"partial.rigid_residual": args.rigid})
+    values.update(parse_assignments(args.set))
+    settings = with_values(DEFAULTS, values)
     if args.method == "zoomout":
-        opts = {k: v for k, v in opts.items() if k in ("partial_rigid", "partial_anchored")}
-        matcher = Matcher(method="zoomout", **opts)
+        matcher = Matcher(method="zoomout", settings=settings)
     else:
-        matcher = Matcher(model=args.model, tta=tta, **opts)
+        matcher = Matcher(model=args.model, tta=tta, settings=settings)
     results, rigid, seconds = {}, {}, {}
     with tempfile.TemporaryDirectory() as work:
         for ds in args.sets.split(","):

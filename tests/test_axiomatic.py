@@ -47,7 +47,7 @@ def test_sinkhorn_zoomout_refines_the_kept_map(humans):
     once_ab, once_ba, _, info = axiomatic.match_shapes(a, b, rezoom_start=None)
     assert "rezoom_start" not in info
     p2p_ab, p2p_ba, C_ba, info = axiomatic.match_shapes(a, b)
-    assert info["rezoom_start"] == axiomatic.REZOOM_START and C_ba.shape == (200, 200)
+    assert info["rezoom_start"] == DEFAULTS.axiomatic.rezoom_start and C_ba.shape == (200, 200)
     assert error(b, p2p_ab) < 0.85 * error(b, once_ab)
     assert error(a, p2p_ba) < 0.85 * error(a, once_ba)
 
@@ -133,10 +133,11 @@ def test_resolvent_mask_is_bounded_and_vanishes_on_equal_eigenvalues():
 def test_starts_are_specs_and_reported(humans):
     """match_shapes takes Start specs (descriptors, weights, size) and lists each in info."""
     a, b = humans
-    wide = axiomatic.Start(20, **axiomatic.WIDE)
+    cfg = DEFAULTS.axiomatic
+    wide = axiomatic.Start(20, n_eig=cfg.wide_eigenpairs, step=cfg.wide_step, weights=tuple(cfg.wide_weights))
     _, _, _, info = axiomatic.match_shapes(a, b, starts=(axiomatic.Start(20), wide), k_final=60)
-    assert [s["wks_eigenpairs"] for s in info["starts"]] == [axiomatic.WKS_EIG, 128]
-    assert info["starts"][1]["weights"] == list(axiomatic.WIDE["weights"])
+    assert [s["wks_eigenpairs"] for s in info["starts"]] == [cfg.wks_eigenpairs, 128]
+    assert info["starts"][1]["weights"] == list(cfg.wide_weights)
     assert info["start"] == int(np.argmax([s["score"] for s in info["starts"]]))
 
 
