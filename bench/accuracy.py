@@ -27,9 +27,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 
 from fmatch_cli.evaluate import GeodesicDistances, auc, geodesic_errors, pck_curve, raw_triangles  # noqa: E402
-from fmatch_cli.io_maps import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
-from fmatch_cli.match import Matcher  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
+from fmatch_cli.io.map_files import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
 
 PAPER = {"faust": 1.5, "smal": 3.6, "shrec_cuts": 2.3, "shrec_holes": 6.9}
 PAPER_ZOOMOUT = {"faust": 6.1, "smal": 38.4}
@@ -62,7 +62,7 @@ def dataset_pairs(data, name):
 def val_pairs(data, path):
     """[(path_a, path_b, gt_a, gt_b)] of a pairs file of shape names (bench/val_pairs/*.txt), looked
     up in FAUST_r or SMAL_r by the file name's first word."""
-    from fmatch_cli.io_maps import read_pairs
+    from fmatch_cli.io.map_files import read_pairs
 
     root = os.path.join(data, "SMAL_r" if os.path.basename(path).startswith("smal") else "FAUST_r")
     names = read_pairs(path)
@@ -342,7 +342,7 @@ def main():
 
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
-    from fmatch_cli.cache import default_cache_dir
+    from fmatch_cli.spectral.cache import default_cache_dir
 
     cache = args.cache_dir or default_cache_dir()
     methods = set(args.methods.split(","))

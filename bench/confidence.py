@@ -27,8 +27,8 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 
 from accuracy import dataset_pairs, git_commit, replace_section, run, subset  # noqa: E402
-from fmatch_cli import confidence  # noqa: E402
-from fmatch_cli.match import Matcher  # noqa: E402
+from fmatch_cli.fmaps import confidence  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
 
 GROUPS = (("faust", "faust"), ("smal", "faust"), ("smal", "smal"))  # (dataset, model)
 

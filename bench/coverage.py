@@ -30,12 +30,13 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
 from accuracy import git_commit  # noqa: E402
-from fmatch_cli.coverage import FACTOR, coverage_mask, region_iou, vertex_areas  # noqa: E402
+from fmatch_cli.matching.coverage import coverage_mask, region_iou, vertex_areas  # noqa: E402
+from fmatch_cli.settings import DEFAULTS  # noqa: E402
 from fmatch_cli.evaluate import raw_triangles  # noqa: E402
-from fmatch_cli.io_maps import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
-from fmatch_cli.match import Matcher  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.partial_shapes import plane_cut  # noqa: E402
+from fmatch_cli.io.map_files import baryc_to_vertices, read_baryc_gt, read_vertex_list  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.train.partial_shapes import plane_cut  # noqa: E402
 
 
 def write_off(path, verts, faces):
@@ -77,7 +78,7 @@ def shrec_pairs(data, kind):
 def measure(matcher, pairs, factors, label):
     """{variant: mean IoU} over the pairs, for the core alone at each closing factor, the core
     grown to A's share of B's area (the default), and all of B (the trivial answer)."""
-    from fmatch_cli.match import mesh_area
+    from fmatch_cli.matching.partial import mesh_area
 
     ious = {}
     for n, (a, b, gt_hits) in enumerate(pairs):
@@ -127,7 +128,7 @@ def main():
     if args.test:
         for kind in ("cuts", "holes"):
             pairs = shrec_pairs(args.data, kind)
-            results[f"SHREC'16 {kind}"] = dict(pairs=len(pairs), iou=measure(matcher, pairs, [FACTOR], kind),
+            results[f"SHREC'16 {kind}"] = dict(pairs=len(pairs), iou=measure(matcher, pairs, [DEFAULTS.coverage.factor], kind),
                                                command=cmd, commit=git_commit())
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
     with open(res_path + ".tmp", "w") as fh:

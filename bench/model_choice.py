@@ -25,8 +25,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 sys.path.insert(0, HERE)
 
 from accuracy import cpu_name, dataset_pairs, git_commit, subset  # noqa: E402
-from fmatch_cli.losses import partial_diag  # noqa: E402
-from fmatch_cli.match import Matcher, looks_partial  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.matching.pipeline import PairState, choose_model, detect_partial, load  # noqa: E402
 
 HUMANS = ("david", "michael", "victoria")
 
@@ -54,15 +54,12 @@ def choices(matcher, pairs, label):
     rows = []
     for n, (a, b) in enumerate(pairs):
         t = time.perf_counter()
-        mesh_a, _, ops_a, area_a = matcher._shape(a)
-        mesh_b, _, ops_b, area_b = matcher._shape(b)
-        ratio = area_a / area_b
-        diag = partial_diag(matcher.k, ratio) if looks_partial(mesh_a, ratio) else None
+        state = PairState(a, b)
+        for stage in (load, detect_partial):
+            state = stage(state, matcher)
         t0 = time.perf_counter()
-        from fmatch_cli.model_choice import choose_model
-
-        models = matcher.partial_models if diag is not None else matcher.models
-        name, losses = choose_model(models, ops_a, ops_b, diag)[:2]
+        state = choose_model(state, matcher)  # the pipeline's own stage
+        name, losses = state.model_name, state.info.get("model_losses")
         rows.append(dict(a=os.path.basename(a), b=os.path.basename(b), chosen=name, losses=losses,
                          seconds=time.perf_counter() - t0))
         print(f"  [{label}] {n + 1}/{len(pairs)} {rows[-1]['a']} -> {rows[-1]['b']}: {name} {losses} "

@@ -28,12 +28,12 @@ sys.path.insert(0, HERE)
 from accuracy import cpu_name, git_commit  # noqa: E402
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
-from fmatch_cli.io_maps import read_vertex_list  # noqa: E402
-from fmatch_cli.match import Matcher  # noqa: E402
+from fmatch_cli.io.map_files import read_vertex_list  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
 from fmatch_cli.settings import DEFAULTS, parse_assignments, with_values  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.partial_shapes import partial_shape  # noqa: E402
-from fmatch_cli.rigid import random_rotation  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.train.partial_shapes import partial_shape  # noqa: E402
+from fmatch_cli.geometry.rigid import random_rotation  # noqa: E402
 
 SEED = 12345  # not the training pool's stream: other cuts than the ones trained on
 

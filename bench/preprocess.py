@@ -81,9 +81,9 @@ def child(path, k, cache_dir, hits):
     """One cold run + `hits` cache hits in this process; prints a JSON line."""
     import resource
 
-    from fmatch_cli import cache as cache_mod
-    from fmatch_cli import preprocess as pre
-    from fmatch_cli import spectral
+    from fmatch_cli.spectral import cache as cache_mod
+    from fmatch_cli.spectral import preprocess as pre
+    from fmatch_cli.spectral import basis as spectral
 
     stages = {}
 

@@ -38,7 +38,7 @@ def main():
     from accuracy import val_pairs
 
     from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors
-    from fmatch_cli.io_maps import read_vertex_list
+    from fmatch_cli.io.map_files import read_vertex_list
 
     errs = []
     for a, b, ga, gb in val_pairs(args.data, args.pairs):

@@ -107,8 +107,8 @@ def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
 
     from fmatch_cli.nn.diffusion_net import ShapeOps
     from fmatch_cli.nn.model import FMatchModel
-    from fmatch_cli.preprocess import load_shape
-    from fmatch_cli.train import pair_step_loss
+    from fmatch_cli.spectral.preprocess import load_shape
+    from fmatch_cli.train.trainer import pair_step_loss
 
     torch.set_num_threads(1)
     ops = [ShapeOps.from_shape(load_shape(p)[1]) for p in (a, b)]
@@ -149,7 +149,7 @@ def main():
     if args.markdown_only:
         return write_markdown(results)
     command = "python bench/speed.py " + " ".join(sys.argv[1:])
-    from fmatch_cli.mesh import load_mesh
+    from fmatch_cli.io.mesh import load_mesh
 
     ttas = [x if x == "auto" else int(x) for x in str(args.tta).split(",") if x]
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,8 +22,8 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 import torch  # noqa: E402
 
-from fmatch_cli.distributed import TrainJob, run_single, train_spawned  # noqa: E402
-from fmatch_cli.train import TrainConfig  # noqa: E402
+from fmatch_cli.train.distributed import TrainJob, run_single, train_spawned  # noqa: E402
+from fmatch_cli.train.trainer import TrainConfig  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -108,7 +108,7 @@ def main():
     if args.warmup < 1 or args.steps <= args.warmup:
         ap.error("need 1 <= --warmup < --steps")
     torch.set_num_threads(1)
-    from fmatch_cli.cache import default_cache_dir
+    from fmatch_cli.spectral.cache import default_cache_dir
 
     files, what = shapes(args.data)
     cache = args.cache_dir or default_cache_dir()

@@ -16,10 +16,10 @@ import time
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-from fmatch_cli.losses import dense_pair_loss, pair_loss, sample_shape  # noqa: E402
+from fmatch_cli.nn.losses import dense_pair_loss, pair_loss, sample_shape  # noqa: E402
 from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
 from fmatch_cli.nn.model import FMatchModel  # noqa: E402
-from fmatch_cli.preprocess import load_shape  # noqa: E402
+from fmatch_cli.spectral.preprocess import load_shape  # noqa: E402
 
 
 def shapes(data):

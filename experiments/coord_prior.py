@@ -28,10 +28,10 @@ sys.path.insert(0, HERE)
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
-from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, map_confidence, network_p2p, shard  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.model_choice import choose_model  # noqa: E402
+from fmatch_cli.fmaps.maps import to_original  # noqa: E402
+from fmatch_cli.matching import Matcher, map_confidence, network_p2p, shard  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.matching.model_choice import choose_model  # noqa: E402
 
 
 def pair_errors(matcher, a, b, ga, gb, weights, geo) -> dict:

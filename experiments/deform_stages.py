@@ -46,10 +46,10 @@ def measure(group: str, data: str, schedules: list[str], part: str | None) -> li
     import torch
 
     from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors
-    from fmatch_cli.maps import to_original
-    from fmatch_cli.match import Matcher, coord_weight_for, network_p2p, shard
-    from fmatch_cli.mesh import load_mesh
-    from fmatch_cli.model_choice import choose_model
+    from fmatch_cli.fmaps.maps import to_original
+    from fmatch_cli.matching import Matcher, coord_weight_for, network_p2p, shard
+    from fmatch_cli.io.mesh import load_mesh
+    from fmatch_cli.matching.model_choice import choose_model
 
     pairs_name, model = group.split(":")
     pairs = shard(val_pairs(data, os.path.join(BENCH, "val_pairs", pairs_name + ".txt")), part)

@@ -34,13 +34,14 @@ sys.path.insert(0, HERE)
 from partial_val import partial_pairs  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from fmatch_cli import confidence  # noqa: E402
-from fmatch_cli import match as match_mod  # noqa: E402
-from fmatch_cli.anchors import anchored_map, distortion_of, edge_graph  # noqa: E402
+from fmatch_cli.fmaps import confidence  # noqa: E402
+from fmatch_cli import matching as match_mod  # noqa: E402
+from fmatch_cli.geometry.graphs import edge_graph  # noqa: E402
+from fmatch_cli.matching.anchors import anchored_map, distortion_of  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
-from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.rigid import (consensus_fit, fit_from, normals_of, register_part, surviving_starts,  # noqa: E402
+from fmatch_cli.fmaps.maps import to_original  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.geometry.rigid import (consensus_fit, fit_from, normals_of, register_part, surviving_starts,  # noqa: E402
                               vertex_spacing)
 
 PLACEMENTS = 4

@@ -31,12 +31,12 @@ sys.path.insert(0, HERE)
 from accuracy import cpu_name, ground_truth, val_pairs  # noqa: E402
 from coverage import write_off  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
-from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, coord_weight_for, network_p2p  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.model_choice import pair_poses  # noqa: E402
-from fmatch_cli.pose import posed, training_frame  # noqa: E402
-from fmatch_cli.rigid import random_rotation  # noqa: E402
+from fmatch_cli.fmaps.maps import to_original  # noqa: E402
+from fmatch_cli.matching import Matcher, coord_weight_for, network_p2p  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.matching.model_choice import pair_poses  # noqa: E402
+from fmatch_cli.geometry.pose import posed, training_frame  # noqa: E402
+from fmatch_cli.geometry.rigid import random_rotation  # noqa: E402
 
 
 def error(p2p_ab, a, b, ga, gb):

@@ -33,9 +33,9 @@ from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 from validate_tta import save, start  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors, surface_area  # noqa: E402
-from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import Matcher, looks_partial, network_p2p  # noqa: E402
-from fmatch_cli.mesh import _components, load_mesh  # noqa: E402
+from fmatch_cli.fmaps.maps import to_original  # noqa: E402
+from fmatch_cli.matching import Matcher, looks_partial, network_p2p  # noqa: E402
+from fmatch_cli.io.mesh import _components, load_mesh  # noqa: E402
 
 # name -> network_p2p options that differ from the defaults
 SETTINGS = {

@@ -33,10 +33,10 @@ sys.path.insert(0, HERE)
 from accuracy import _orig_verts, ground_truth, val_pairs  # noqa: E402
 
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
-from fmatch_cli.maps import to_original  # noqa: E402
-from fmatch_cli.match import (Matcher, TTAPolicy, TTAStage, coord_weight_for, map_confidence, network_p2p,  # noqa: E402
+from fmatch_cli.fmaps.maps import to_original  # noqa: E402
+from fmatch_cli.matching import (Matcher, TTAPolicy, TTAStage, coord_weight_for, map_confidence, network_p2p,  # noqa: E402
                               shard)
-from fmatch_cli.mesh import load_mesh  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
 
 
 def start(args) -> dict:
@@ -66,7 +66,7 @@ def pair_curve(matcher, a, b, ga, gb, scope, steps, eval_at, geo, lr=1e-3):
     and residuals (match.map_confidence)}, 'step_seconds': mean}."""
     import torch
 
-    from fmatch_cli.model_choice import choose_model
+    from fmatch_cli.matching.model_choice import choose_model
 
     mesh_a, shape_a, ops_a, _ = matcher._shape(a)
     mesh_b, shape_b, ops_b, _ = matcher._shape(b)
@@ -100,7 +100,7 @@ def replay(curves_by_scope, policy):
     policy.far_scope; without it (or on curves recorded without confidence), a pair whose first
     loss is above policy.far_loss does (recorded from the trained weights; the rule's one step
     of scope "last" before it is left out)."""
-    from fmatch_cli.match import loss_plateau
+    from fmatch_cli.matching import loss_plateau
 
     out = []
     near = curves_by_scope[policy.near_scope]["curves"]

@@ -48,11 +48,11 @@ def zoom_name(k, s, eps):
 def measure(path_a, path_b, gt_a, gt_b, cache_dir=None) -> dict:
     import torch
 
-    from fmatch_cli import axiomatic as ax
-    from fmatch_cli import maps as M
+    from fmatch_cli.fmaps import axiomatic as ax
+    from fmatch_cli.fmaps import maps as M
     from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors
-    from fmatch_cli.io_maps import read_vertex_list
-    from fmatch_cli.preprocess import load_shape
+    from fmatch_cli.io.map_files import read_vertex_list
+    from fmatch_cli.spectral.preprocess import load_shape
 
     mesh_a, sa, _ = load_shape(path_a, 200, cache_dir)
     mesh_b, sb, _ = load_shape(path_b, 200, cache_dir)

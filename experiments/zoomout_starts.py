@@ -29,7 +29,7 @@ sys.path.insert(0, HERE)
 
 from accuracy import _orig_verts, val_pairs  # noqa: E402
 
-from fmatch_cli import axiomatic as ax  # noqa: E402
+from fmatch_cli.fmaps import axiomatic as ax  # noqa: E402
 
 ENERGIES = {"D1W1": {}, "D1W2": dict(weights=ax.WIDE["weights"]),
             "D2W1": dict(n_eig=ax.WIDE["n_eig"], step=ax.WIDE["step"]), "D2W2": ax.WIDE}
@@ -66,10 +66,10 @@ def kept(row, names, key, stop=None, min_starts=ax.MIN_STARTS):
 
 
 def measure(pair, cache):
-    from fmatch_cli import confidence
+    from fmatch_cli.fmaps import confidence
     from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors
-    from fmatch_cli.io_maps import read_vertex_list
-    from fmatch_cli.preprocess import load_shape
+    from fmatch_cli.io.map_files import read_vertex_list
+    from fmatch_cli.spectral.preprocess import load_shape
 
     a, b, ga, gb = pair
     ma, sa, _ = load_shape(a, 200, cache)
@@ -137,7 +137,7 @@ def main():
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     import torch
 
-    from fmatch_cli.cache import default_cache_dir
+    from fmatch_cli.spectral.cache import default_cache_dir
 
     torch.set_num_threads(1)
     path = os.path.join(HERE, "results", "zoomout_starts.json")

@@ -145,7 +145,7 @@ def example_paths():
 @pytest.fixture(scope="session")
 def example_mesh(example_paths):
     """The first example mesh as a validated `Mesh`."""
-    from fmatch_cli.mesh import load_mesh
+    from fmatch_cli.io.mesh import load_mesh
 
     return load_mesh(example_paths[0])
 
@@ -154,7 +154,7 @@ def example_mesh(example_paths):
 def env(tmp_path_factory):
     """Three 642-vertex spheres (s0-s2.obj), a tiny model trained one step on them (k = 30),
     their spectral cache, an identity map s0 -> s1 and a regular file (to put outputs under)."""
-    from fmatch_cli.train import Trainer
+    from fmatch_cli.train.trainer import Trainer
     from test_train import small_cfg, write_spheres
 
     tmp = str(tmp_path_factory.mktemp("fmatch-env"))
@@ -258,7 +258,7 @@ def run_cli(*args):
 def example_spectra(tmp_path_factory):
     """SpectralShape (k = 200) of the example humans rest and run01 (same vertex order: the ground
     truth between them is the identity), preprocessed once into a temporary cache."""
-    from fmatch_cli.preprocess import load_shape
+    from fmatch_cli.spectral.preprocess import load_shape
 
     cache = str(tmp_path_factory.mktemp("spectra"))
     return [load_shape(os.path.join(EXAMPLES, f), 200, cache)[1] for f in ("human_rest_3k.obj", "human_run01_3k.obj")]

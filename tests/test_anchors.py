@@ -7,10 +7,11 @@ import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
 
-from fmatch_cli.anchors import (anchored_map, by_distances, consistent_points, distortion_of,
-                                edge_graph, geodesic_distortion, placed_piece, sample_count, spread_map)
-from fmatch_cli.axiomatic import farthest_points
-from fmatch_cli.rigid import map_starts, register_part, turn_starts
+from fmatch_cli.geometry.graphs import edge_graph
+from fmatch_cli.matching.anchors import (anchored_map, by_distances, consistent_points, distortion_of,
+                                         geodesic_distortion, placed_piece, sample_count, spread_map)
+from fmatch_cli.geometry.sampling import farthest_points
+from fmatch_cli.geometry.rigid import map_starts, register_part, turn_starts
 from fmatch_cli.settings import DEFAULTS
 
 

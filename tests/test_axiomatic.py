@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from fmatch_cli import axiomatic
-from fmatch_cli.maps import laplacian_fmap, zoomout
+from fmatch_cli.fmaps import axiomatic
+from fmatch_cli.fmaps.maps import laplacian_fmap, zoomout
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.settings import DEFAULTS
 
@@ -88,7 +88,7 @@ def test_start_score_prefers_lower_residuals():
 def test_the_confidence_rejects_the_mirrored_map(humans):
     """The residuals see what the descriptors cannot: the left/right mirror of the true map (an
     isometry too) has a confidence far below the true map's."""
-    from fmatch_cli import confidence
+    from fmatch_cli.fmaps import confidence
 
     a, b = humans
     same, mirror = np.arange(len(a.vertices)), mirror_map(a)

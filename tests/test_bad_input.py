@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from conftest import icosphere, off_text, ply_binary, ply_text, run_cli, stl_binary, stl_text, obj_text
 from fmatch_cli.errors import InputError
-from fmatch_cli.mesh import load_mesh
+from fmatch_cli.io.mesh import load_mesh
 
 V, F = icosphere(1)  # 42 vertices
 TRI = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)

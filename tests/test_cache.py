@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 
 from conftest import write_mesh
-from fmatch_cli import cache as cache_mod
-from fmatch_cli.cache import SpectralCache, default_cache_dir, mesh_key, save_npz_atomic
-from fmatch_cli.mesh import load_mesh
-from fmatch_cli.spectral import compute_spectral
+from fmatch_cli.spectral import cache as cache_mod
+from fmatch_cli.spectral.cache import SpectralCache, default_cache_dir, mesh_key, save_npz_atomic
+from fmatch_cli.io.mesh import load_mesh
+from fmatch_cli.spectral.basis import compute_spectral
 
 K = 20
 
 
 @pytest.fixture
 def mesh(sphere):
-    from fmatch_cli.mesh import validate
+    from fmatch_cli.io.mesh import validate
 
     v, f = sphere
     return validate("sphere.off", v * [1.0, 1.2, 0.9], f)  # no exact multiplicities
@@ -210,8 +210,8 @@ def test_default_cache_dir(monkeypatch, tmp_path):
 
 WRITER = """
 import sys
-from fmatch_cli.cache import SpectralCache, _pack, save_npz_atomic
-from fmatch_cli.mesh import load_mesh
+from fmatch_cli.spectral.cache import SpectralCache, _pack, save_npz_atomic
+from fmatch_cli.io.mesh import load_mesh
 m = load_mesh(sys.argv[1])
 c = SpectralCache(sys.argv[2])
 s = c.get(m, 20)  # both processes miss and write at about the same time

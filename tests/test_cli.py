@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from conftest import run_cli
-from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR, read_checkpoint
+from fmatch_cli.nn.checkpoint import SHIPPED, SHIPPED_DIR, read_checkpoint
 from fmatch_cli.cli import cli
-from fmatch_cli.train import find_split, training_files
+from fmatch_cli.train.trainer import find_split, training_files
 
 COMMANDS = sorted(cli.commands)
 

@@ -5,9 +5,9 @@ import shutil
 import numpy as np
 
 from conftest import run_cli, write_mesh
-from fmatch_cli.cache import SpectralCache
-from fmatch_cli.mesh import load_mesh
-from fmatch_cli.preprocess import load_shape, preprocess_files
+from fmatch_cli.spectral.cache import SpectralCache
+from fmatch_cli.io.mesh import load_mesh
+from fmatch_cli.spectral.preprocess import load_shape, preprocess_files
 
 
 def test_preprocess_examples_then_hit(tmp_path, example_paths):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from fmatch_cli import confidence
+from fmatch_cli.fmaps import confidence
 
 
 @pytest.fixture(scope="module")

@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from fmatch_cli.coverage import coverage_mask, coverage_summary, region_iou, vertex_areas
+from fmatch_cli.matching.coverage import coverage_mask, coverage_summary, region_iou, vertex_areas
 
 
 @pytest.fixture(scope="module")
 def human():
-    from fmatch_cli.mesh import load_mesh
+    from fmatch_cli.io.mesh import load_mesh
     import os
 
     here = os.path.dirname(os.path.abspath(__file__))

@@ -4,9 +4,9 @@ import os
 import numpy as np
 import torch
 
-from fmatch_cli.deform import smooth_displacement
+from fmatch_cli.geometry.deform import smooth_displacement
 from fmatch_cli.nn.diffusion_net import ShapeOps
-from fmatch_cli.preprocess import load_shape
+from fmatch_cli.spectral.preprocess import load_shape
 
 from conftest import icosphere, write_mesh
 

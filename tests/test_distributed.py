@@ -12,12 +12,12 @@ import torch
 
 torch.set_num_threads(1)
 
-from fmatch_cli.checkpoint import read_checkpoint
-from fmatch_cli.distributed import TrainJob, run_single, train_spawned
+from fmatch_cli.nn.checkpoint import read_checkpoint
+from fmatch_cli.train.distributed import TrainJob, run_single, train_spawned
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.nn.model import FMatchModel
-from fmatch_cli.preprocess import load_shape
-from fmatch_cli.train import TrainConfig, _lr_lambda, pair_step_loss
+from fmatch_cli.spectral.preprocess import load_shape
+from fmatch_cli.train.trainer import TrainConfig, _lr_lambda, pair_step_loss
 
 from test_train import SMALL, write_spheres
 
@@ -111,8 +111,8 @@ def test_two_processes_average_the_gradients_stop_on_ctrl_c_and_resume_with_anot
 def test_each_rank_takes_its_draw_of_pair_and_partial_shape(spheres, tmp_path):
     """With N ranks, the step's N draws (pair, and whether and which part is Y) are the N next
     draws of the one-process streams; rank r takes the r-th (DistTrainer._draw, no process group)."""
-    from fmatch_cli.distributed import DistTrainer
-    from fmatch_cli.train import Trainer
+    from fmatch_cli.train.distributed import DistTrainer
+    from fmatch_cli.train.trainer import Trainer
 
     files, cache = spheres
     make = lambda: Trainer(files, cfg(1, partial=0.5, partial_variants=2), str(tmp_path / "d.pt"), cache_dir=cache,

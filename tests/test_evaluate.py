@@ -8,8 +8,8 @@ import pytest
 from conftest import coloured, png_pixels
 from fmatch_cli import evaluate as ev
 from fmatch_cli.cli import main
-from fmatch_cli.io_maps import pair_output_name, write_map
-from fmatch_cli.mesh import load_mesh
+from fmatch_cli.io.map_files import pair_output_name, write_map
+from fmatch_cli.io.mesh import load_mesh
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MESHES = os.path.join(REPO, "examples", "meshes")
@@ -264,7 +264,7 @@ def test_faust_pair_ground_truth_map(fmatch_data):
     root = os.path.join(fmatch_data, "FAUST_r")
     if not os.path.isdir(os.path.join(root, "off")):
         pytest.skip(f"FAUST_r not found in {fmatch_data} (set FMATCH_DATA)")
-    from fmatch_cli.io_maps import read_vertex_list
+    from fmatch_cli.io.map_files import read_vertex_list
 
     a, b = "tr_reg_080", "tr_reg_081"
     ma, mb = load_mesh(f"{root}/off/{a}.off"), load_mesh(f"{root}/off/{b}.off")

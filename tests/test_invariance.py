@@ -7,8 +7,8 @@ import torch
 
 from fmatch_cli.evaluate import geodesic_errors
 from fmatch_cli.matching import Matcher
-from fmatch_cli.mesh import load_mesh
-from fmatch_cli.rigid import random_rotation
+from fmatch_cli.io.mesh import load_mesh
+from fmatch_cli.geometry.rigid import random_rotation
 
 from conftest import EXAMPLES, write_mesh
 

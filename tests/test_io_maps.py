@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fmatch_cli.errors import InputError
-from fmatch_cli.io_maps import (baryc_to_vertices, find_prediction, pair_output_name, read_baryc_gt,
+from fmatch_cli.io.map_files import (baryc_to_vertices, find_prediction, pair_output_name, read_baryc_gt,
                                 read_labels, read_map, read_pairs, read_scalars, read_vertex_list,
                                 write_map)
 

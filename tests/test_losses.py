@@ -7,11 +7,11 @@ import torch
 torch.set_num_threads(1)  # more threads than free cores spin-wait
 import trimesh
 
-from fmatch_cli.losses import (bijectivity, contrastive, dense_pair_loss, orthogonality, pair_loss,
+from fmatch_cli.nn.losses import (bijectivity, contrastive, dense_pair_loss, orthogonality, pair_loss,
                                partial_diag, sample_shape, soft_map)
-from fmatch_cli.mesh import validate
+from fmatch_cli.io.mesh import validate
 from fmatch_cli.nn.diffusion_net import ShapeOps
-from fmatch_cli.spectral import compute_spectral
+from fmatch_cli.spectral.basis import compute_spectral
 
 
 def sphere_ops(k=30, subdiv=3):
@@ -104,7 +104,7 @@ if __name__ == "__main__":
 
 class TestDirichlet(unittest.TestCase):
     def test_smooth_map_has_lower_energy_than_a_scrambled_one(self):
-        from fmatch_cli.losses import dirichlet
+        from fmatch_cli.nn.losses import dirichlet
 
         o = sphere_ops(k=10, subdiv=2)
         X = o.xyz

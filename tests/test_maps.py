@@ -1,4 +1,4 @@
-"""Point-map / functional-map operators (fmatch_cli.maps)."""
+"""Point-map / functional-map operators (fmatch_cli.fmaps.maps)."""
 import os
 import unittest
 
@@ -6,9 +6,9 @@ import numpy as np
 import torch
 
 from fmatch_cli.evaluate import geodesic_errors
-from fmatch_cli.maps import candidate_pairs, nn_query_both, sinkhorn_maps, zoomout, zoomout_both
+from fmatch_cli.fmaps.maps import candidate_pairs, nn_query_both, sinkhorn_maps, zoomout, zoomout_both
 from fmatch_cli.nn.diffusion_net import ShapeOps
-from fmatch_cli.preprocess import load_shape
+from fmatch_cli.spectral.preprocess import load_shape
 
 EX = os.path.join(os.path.dirname(__file__), "..", "examples", "meshes")
 

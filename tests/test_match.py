@@ -11,13 +11,13 @@ import trimesh
 
 torch.set_num_threads(1)  # more threads than free cores spin-wait
 
-from fmatch_cli.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
+from fmatch_cli.nn.checkpoint import SHIPPED, SHIPPED_DIR  # noqa: E402
 from fmatch_cli.evaluate import geodesic_errors  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
 from fmatch_cli.settings import DEFAULTS  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.rigid import random_rotation  # noqa: E402
-from fmatch_cli.train import Trainer  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.geometry.rigid import random_rotation  # noqa: E402
+from fmatch_cli.train.trainer import Trainer  # noqa: E402
 
 from test_anchors import bent  # noqa: E402
 from test_train import small_cfg, write_spheres  # noqa: E402
@@ -236,11 +236,11 @@ class TestMatchMechanics(unittest.TestCase):
         output layer and solver on full features."""
         import copy
 
-        from fmatch_cli.checkpoint import load_model
-        from fmatch_cli.losses import pair_loss, sample_shape
+        from fmatch_cli.nn.checkpoint import load_model
+        from fmatch_cli.nn.losses import pair_loss, sample_shape
         from fmatch_cli.matching.tta import _adam_step, test_time_adapt
         from fmatch_cli.nn.diffusion_net import ShapeOps
-        from fmatch_cli.preprocess import load_shape
+        from fmatch_cli.spectral.preprocess import load_shape
 
         model, cfg = load_model(self.model)
         ops = [ShapeOps.from_shape(load_shape(f, int(cfg["k"]), self.cache)[1]) for f in self.files[:2]]
@@ -367,7 +367,7 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(err["network"].mean(), rand.mean() / 100)
 
     def test_both_shipped_models_load_by_name(self):
-        from fmatch_cli.checkpoint import load_model
+        from fmatch_cli.nn.checkpoint import load_model
 
         for name in ("faust", "smal"):
             if not os.path.exists(os.path.join(SHIPPED_DIR, SHIPPED[name])):
@@ -454,11 +454,11 @@ class TestShippedModel(unittest.TestCase):
         keeps it about as good (these two meshes share their connectivity, which favours the plain
         map); the subset search for large shapes (forced by max_targets < n) stays close to the
         full search."""
-        from fmatch_cli.checkpoint import load_model
-        from fmatch_cli.maps import feature_p2p
+        from fmatch_cli.nn.checkpoint import load_model
+        from fmatch_cli.fmaps.maps import feature_p2p
         from fmatch_cli.matching.network_map import network_p2p
         from fmatch_cli.nn.diffusion_net import ShapeOps
-        from fmatch_cli.preprocess import load_shape
+        from fmatch_cli.spectral.preprocess import load_shape
 
         model, _ = load_model(None)
         _, sa, _ = load_shape(REST)

@@ -6,7 +6,7 @@ import pytest
 
 from conftest import grid, icosphere, write_bytes, write_mesh
 from fmatch_cli.errors import InputError
-from fmatch_cli.mesh import MESH_EXTENSIONS, fan_triangulate, find_meshes, load_mesh, validate
+from fmatch_cli.io.mesh import MESH_EXTENSIONS, fan_triangulate, find_meshes, load_mesh, validate
 
 V4 = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.5]], float)
 

@@ -3,14 +3,14 @@ import os
 
 import torch
 
-from fmatch_cli.checkpoint import PARTIAL_MODELS, installed_models, load_model
+from fmatch_cli.nn.checkpoint import PARTIAL_MODELS, installed_models, load_model
 from fmatch_cli.matching import Matcher
 from fmatch_cli.settings import DEFAULTS
-from fmatch_cli.model_choice import choose_model, pair_losses
+from fmatch_cli.matching.model_choice import choose_model, pair_losses
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.nn.model import FMatchModel
-from fmatch_cli.preprocess import load_shape
-from fmatch_cli.train import Trainer
+from fmatch_cli.spectral.preprocess import load_shape
+from fmatch_cli.train.trainer import Trainer
 
 from conftest import EXAMPLES
 from test_train import SMALL, small_cfg, write_spheres
@@ -49,8 +49,8 @@ def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     partial A and among the full-shape models otherwise; a named model is used as it is."""
     import trimesh
 
-    from fmatch_cli import checkpoint
-    from fmatch_cli.checkpoint import save_checkpoint
+    from fmatch_cli.nn import checkpoint
+    from fmatch_cli.nn.checkpoint import save_checkpoint
 
     monkeypatch.setattr(checkpoint, "SHIPPED_DIR", str(tmp_path))
     for i, name in enumerate(("faust", "smal", "faust_partial", "smal_partial")):

@@ -5,8 +5,8 @@ import pytest
 import trimesh
 
 from fmatch_cli.errors import InputError
-from fmatch_cli.mesh import components, face_areas, unique_edges, validate
-from fmatch_cli.partial_shapes import geodesic_holes, partial_shape, plane_cut
+from fmatch_cli.io.mesh import components, face_areas, unique_edges, validate
+from fmatch_cli.train.partial_shapes import geodesic_holes, partial_shape, plane_cut
 
 KEEP = {plane_cut: (0.5, 0.8), geodesic_holes: (0.6, 0.9)}
 
@@ -110,7 +110,7 @@ def test_a_part_at_its_full_shapes_scale(bumpy):
     import torch
 
     from fmatch_cli.nn.diffusion_net import ShapeOps
-    from fmatch_cli.spectral import compute_spectral
+    from fmatch_cli.spectral.basis import compute_spectral
 
     kept, faces = plane_cut(*bumpy, np.random.default_rng(0))
     ops = ShapeOps.from_shape(compute_spectral(validate("part", bumpy[0][kept], faces), 20))
@@ -126,9 +126,9 @@ def test_a_part_at_its_full_shapes_scale(bumpy):
 def test_processes_share_the_pools_spectra(tmp_path, monkeypatch):
     """partial_pool's shards (rank, world) together fill the cache with every part, each once,
     so the whole pool then reads back without computing anything."""
-    from fmatch_cli import cache as cache_mod
-    from fmatch_cli.mesh import load_mesh
-    from fmatch_cli.train import partial_pool
+    from fmatch_cli.spectral import cache as cache_mod
+    from fmatch_cli.io.mesh import load_mesh
+    from fmatch_cli.train.trainer import partial_pool
 
     from test_train import write_spheres
 

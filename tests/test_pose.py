@@ -7,16 +7,16 @@ import os
 import numpy as np
 import torch
 
-from fmatch_cli.checkpoint import save_checkpoint
+from fmatch_cli.nn.checkpoint import save_checkpoint
 from fmatch_cli.matching import Matcher
 from fmatch_cli.settings import DEFAULTS
 
 DEFAULT_DEFORM = DEFAULTS.pose.deform_stages
 R0 = DEFAULTS.replace(**{"refine.start": 0})  # no refinement: faster
-from fmatch_cli.mesh import load_mesh
+from fmatch_cli.io.mesh import load_mesh
 from fmatch_cli.nn.diffusion_net import random_pose_jitter
 from fmatch_cli.nn.model import FMatchModel
-from fmatch_cli.pose import CANDIDATES, SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
+from fmatch_cli.geometry.pose import CANDIDATES, SIGNS, best_pose, posed, principal_frames, training_frame, uses_pose
 
 from conftest import EXAMPLES, run_cli, write_mesh
 from test_invariance import random_rotation
@@ -87,7 +87,7 @@ def test_best_pose_picks_the_pair_of_frames_with_the_lowest_loss():
 def test_best_pose_for_a_partial_a_tries_every_principal_axis_as_up():
     """any_up_a: A's candidates are the six axis_frames (B's stay the two CANDIDATES); a part
     whose up is its longest axis is found upright, which the two candidates cannot do."""
-    from fmatch_cli.pose import axis_frames, up_name
+    from fmatch_cli.geometry.pose import axis_frames, up_name
 
     xyz, mass = ellipsoid_points()
 
@@ -195,7 +195,7 @@ def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
 def test_axis_frames_offer_every_principal_axis_as_up():
     """A partial shape's principal axes need not keep the full shape's order: each of the six
     signed axes is a candidate for up, and the frames follow a rotation of the shape."""
-    from fmatch_cli.pose import axis_frames
+    from fmatch_cli.geometry.pose import axis_frames
 
     xyz, mass = ellipsoid_points()
     frames = axis_frames(xyz, mass)
@@ -226,7 +226,7 @@ def _ellipsoid_ops(tmp_path, k=30):
     """ShapeOps and faces of an icosphere stretched to semi-axes 2, 1, 0.6 (x long, y up)."""
     from conftest import icosphere
     from fmatch_cli.nn.diffusion_net import ShapeOps
-    from fmatch_cli.preprocess import load_shape
+    from fmatch_cli.spectral.preprocess import load_shape
 
     v, f = icosphere(3)
     path = os.path.join(str(tmp_path), "ellipsoid.off")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from fmatch_cli.rigid import cube_rotations, icp, kabsch, map_starts, position_starts, register_part, turn_starts
+from fmatch_cli.geometry.rigid import cube_rotations, icp, kabsch, map_starts, position_starts, register_part, turn_starts
 
 from conftest import icosphere
 
@@ -98,7 +98,7 @@ def test_cube_rotations_and_a_part_found_from_a_useless_map():
 
 
 def test_vertex_spacing_is_the_nearest_neighbour_step():
-    from fmatch_cli.rigid import vertex_spacing
+    from fmatch_cli.geometry.rigid import vertex_spacing
 
     g = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0), [0.0]), -1).reshape(-1, 3) * 0.3
     assert vertex_spacing(g) == pytest.approx(0.3)

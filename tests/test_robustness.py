@@ -30,12 +30,12 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from fmatch_cli import cli  # noqa: E402
-from fmatch_cli.cache import SpectralCache  # noqa: E402
-from fmatch_cli.checkpoint import load_model, read_checkpoint  # noqa: E402
+from fmatch_cli.spectral.cache import SpectralCache  # noqa: E402
+from fmatch_cli.nn.checkpoint import load_model, read_checkpoint  # noqa: E402
 from fmatch_cli.errors import CheckpointError, InputError  # noqa: E402
-from fmatch_cli.io_maps import read_baryc_gt, read_map, read_vertex_list  # noqa: E402
-from fmatch_cli.mesh import load_mesh  # noqa: E402
-from fmatch_cli.train import Trainer, TrainConfig  # noqa: E402
+from fmatch_cli.io.map_files import read_baryc_gt, read_map, read_vertex_list  # noqa: E402
+from fmatch_cli.io.mesh import load_mesh  # noqa: E402
+from fmatch_cli.train.trainer import Trainer, TrainConfig  # noqa: E402
 
 from conftest import run_cli  # noqa: E402
 from test_bad_input import leftovers, make_case  # noqa: E402
@@ -288,13 +288,13 @@ def test_outputs_in_impossible_locations(env, tmp_path, monkeypatch):
 
     import fmatch_cli.evaluate
     import fmatch_cli.matching.pipeline
-    import fmatch_cli.train
-    import fmatch_cli.transfer
+    import fmatch_cli.train.trainer
+    import fmatch_cli.outputs.transfer
 
-    for target in (fmatch_cli.matching.pipeline.Matcher, fmatch_cli.train.Trainer):
+    for target in (fmatch_cli.matching.pipeline.Matcher, fmatch_cli.train.trainer.Trainer):
         monkeypatch.setattr(target, "__init__", no_work)
     monkeypatch.setattr(fmatch_cli.evaluate, "load_ground_truth", no_work)
-    monkeypatch.setattr(fmatch_cli.transfer, "transfer", no_work)
+    monkeypatch.setattr(fmatch_cli.outputs.transfer, "transfer", no_work)
     for args in cases:
         res = fm(*args)
         assert_one_line_error(res, 3)
@@ -325,7 +325,7 @@ def test_read_only_folder(env, tmp_path, monkeypatch):
     os.makedirs(ro)
     os.chmod(ro, 0o555)
     if os.geteuid() == 0:
-        import fmatch_cli.io_maps as io_maps
+        import fmatch_cli.io.map_files as io_maps
 
         real = os.access
         monkeypatch.setattr(io_maps.os, "access",

@@ -60,9 +60,9 @@ def test_conflicts_name_the_settings_that_cannot_take_effect():
 def test_no_tuned_constant_outside_settings():
     """Module-level UPPER_CASE numbers in the matcher's modules are gone: the values live in
     settings.py (names, formats, file limits and exit codes may stay where they are used)."""
-    matcher_modules = ["anchors.py", "rigid.py", "maps.py", "confidence.py", "coverage.py", "model_choice.py",
-                       "axiomatic.py"] + [os.path.join("matching", f) for f in os.listdir(os.path.join(SRC, "matching"))
-                                          if f.endswith(".py")]
+    matcher_modules = [os.path.join(folder, f) for folder in ("matching", "fmaps", "geometry")
+                       for f in os.listdir(os.path.join(SRC, folder)) if f.endswith(".py")]
+    definitions = {os.path.join("geometry", "pose.py"): {"SIGNS", "CANDIDATES"}}  # the frames' axis signs
     found = []
     for rel in matcher_modules:
         tree = ast.parse(open(os.path.join(SRC, rel), encoding="utf-8").read())
@@ -71,6 +71,7 @@ def test_no_tuned_constant_outside_settings():
                 names = [t.id for t in node.targets if isinstance(t, ast.Name)]
                 numbers = [c for c in ast.walk(node.value) if isinstance(c, ast.Constant)
                            and isinstance(c.value, (int, float)) and not isinstance(c.value, bool)]
-                if names and numbers and all(n.isupper() for n in names):
+                if names and numbers and all(n.isupper() for n in names) and \
+                        not set(names) <= definitions.get(rel, set()):
                     found.append(f"{rel}: {', '.join(names)}")
     assert not found, found

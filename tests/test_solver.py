@@ -7,7 +7,7 @@ import torch
 
 torch.set_num_threads(1)  # more threads than free cores spin-wait
 
-from fmatch_cli.maps import fmap_to_p2p, nn_query, p2p_to_fmap
+from fmatch_cli.fmaps.maps import fmap_to_p2p, nn_query, p2p_to_fmap
 from fmatch_cli.nn.fmap_solver import RegularizedFMSolver, _RowSolve, resolvent_mask, safe_pow
 
 
@@ -132,7 +132,7 @@ class TestMaps(unittest.TestCase):
         self.assertTrue(torch.equal(fmap_to_p2p(C_yx, evecs_x, evecs_y), inv))
 
     def test_feature_embedding_keeps_feature_distances(self):
-        from fmatch_cli.maps import feature_embedding
+        from fmatch_cli.fmaps.maps import feature_embedding
 
         g = torch.Generator().manual_seed(0)
         F_a, F_b = torch.randn(60, 16, generator=g, dtype=torch.float64), torch.randn(50, 16, generator=g, dtype=torch.float64)
@@ -173,7 +173,7 @@ class TestLargeMeshSearch(unittest.TestCase):
     def test_subset_search_with_descent_finds_the_exact_match_on_a_grid(self):
         import trimesh
 
-        from fmatch_cli.maps import greedy_descent, neighbours
+        from fmatch_cli.fmaps.maps import greedy_descent, neighbours
 
         m = trimesh.creation.icosphere(subdivisions=4)
         base = torch.tensor(m.vertices, dtype=torch.float32)

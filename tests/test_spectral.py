@@ -4,10 +4,10 @@ import pytest
 import scipy.sparse as sp
 
 from conftest import grid, icosphere
-from fmatch_cli import spectral
+from fmatch_cli.spectral import basis as spectral
 from fmatch_cli.errors import InputError
-from fmatch_cli.mesh import validate
-from fmatch_cli.spectral import compute_spectral, eigenbasis, gradient_operators, laplacian, wks
+from fmatch_cli.io.mesh import validate
+from fmatch_cli.spectral.basis import compute_spectral, eigenbasis, gradient_operators, laplacian, wks
 
 # l(l+1) with multiplicity 2l+1: the spectrum of the unit sphere
 SPHERE = np.concatenate([[l * (l + 1)] * (2 * l + 1) for l in range(5)])  # 25 values

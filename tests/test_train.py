@@ -12,9 +12,9 @@ import torch
 torch.set_num_threads(1)  # more threads than free cores spin-wait
 import trimesh
 
-from fmatch_cli.checkpoint import load_model, read_checkpoint
+from fmatch_cli.nn.checkpoint import load_model, read_checkpoint
 from fmatch_cli.errors import CheckpointError
-from fmatch_cli.train import Trainer, TrainConfig, pair_step_loss
+from fmatch_cli.train.trainer import Trainer, TrainConfig, pair_step_loss
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 EXAMPLES = os.path.join(HERE, "..", "examples", "meshes")
@@ -119,7 +119,7 @@ class TestTraining(unittest.TestCase):
     def test_partial_steps_pair_a_full_x_with_a_part_of_y(self):
         """--partial 1: every step's Y is a pool part of shape j, with its partial_diag target;
         X stays the full shape i. --partial 0 never draws from the partial stream."""
-        from fmatch_cli.losses import partial_diag
+        from fmatch_cli.nn.losses import partial_diag
 
         out = os.path.join(self.tmp.name, "partial.pt")
         logged, progress = [], []

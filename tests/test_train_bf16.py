@@ -8,8 +8,8 @@ torch.set_num_threads(1)
 
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.nn.model import FMatchModel
-from fmatch_cli.preprocess import load_shape
-from fmatch_cli.train import bf16_supported, pair_step_loss
+from fmatch_cli.spectral.preprocess import load_shape
+from fmatch_cli.train.trainer import bf16_supported, pair_step_loss
 
 from conftest import EXAMPLES, run_cli
 

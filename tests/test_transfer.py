@@ -7,9 +7,9 @@ import trimesh
 
 from conftest import coloured, png_pixels
 from fmatch_cli.cli import main
-from fmatch_cli.io_maps import write_map
-from fmatch_cli.mesh import load_mesh
-from fmatch_cli.transfer import label_colors, ply_bytes, reference_colors
+from fmatch_cli.io.map_files import write_map
+from fmatch_cli.io.mesh import load_mesh
+from fmatch_cli.outputs.transfer import label_colors, ply_bytes, reference_colors
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 A = os.path.join(REPO, "examples", "meshes", "human_rest_3k.obj")

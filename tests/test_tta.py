@@ -17,7 +17,7 @@ from click.testing import CliRunner
 
 torch.set_num_threads(1)
 
-from fmatch_cli.checkpoint import load_model  # noqa: E402
+from fmatch_cli.nn.checkpoint import load_model  # noqa: E402
 from fmatch_cli.cli import cli  # noqa: E402
 from fmatch_cli.errors import FmatchError  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
@@ -34,8 +34,8 @@ def TTAPolicy(**fields):
 def with_policy(policy):
     return dataclasses.replace(DEFAULTS, tta=policy)
 from fmatch_cli.nn.diffusion_net import ShapeOps  # noqa: E402
-from fmatch_cli.preprocess import load_shape  # noqa: E402
-from fmatch_cli.train import Trainer  # noqa: E402
+from fmatch_cli.spectral.preprocess import load_shape  # noqa: E402
+from fmatch_cli.train.trainer import Trainer  # noqa: E402
 
 from test_train import small_cfg, write_spheres  # noqa: E402
 

@@ -43,8 +43,8 @@ def nearest_map(src, dst):
     """A cheap, deterministic, imperfect map src -> dst: nearest vertex in space."""
     from scipy.spatial import cKDTree
 
-    from fmatch_cli.mesh import load_mesh
-    from fmatch_cli.transfer import original_arrays
+    from fmatch_cli.io.mesh import load_mesh
+    from fmatch_cli.outputs.transfer import original_arrays
 
     va, vb = original_arrays(load_mesh(src))[0], original_arrays(load_mesh(dst))[0]
     return cKDTree(vb).query(va)[1]
@@ -54,7 +54,7 @@ def nearest_map(src, dst):
 
 
 def test_display_mesh_is_the_mesh_below_the_limit_and_decimated_above_it():
-    from fmatch_cli.view import display_mesh
+    from fmatch_cli.outputs.view import display_mesh
 
     v, f = icosphere(5)                                      # 10242 vertices
     same = display_mesh(v, f, limit=len(v))
@@ -72,7 +72,7 @@ def test_display_mesh_is_the_mesh_below_the_limit_and_decimated_above_it():
 
 
 def test_non_manifold_mesh_is_clustered_for_display():
-    from fmatch_cli.view import display_mesh
+    from fmatch_cli.outputs.view import display_mesh
 
     v, f = icosphere(4)
     f = np.concatenate([f, f[:50][:, [0, 2, 1]]])            # edges with four faces
@@ -84,7 +84,7 @@ def test_non_manifold_mesh_is_clustered_for_display():
 def test_page_of_a_5k_pair_stays_under_2_mb():
     import trimesh
 
-    from fmatch_cli.view import page_data, render_html
+    from fmatch_cli.outputs.view import page_data, render_html
 
     s = trimesh.creation.uv_sphere(count=[52, 50])
     v, f = np.asarray(s.vertices), np.asarray(s.faces)
@@ -96,7 +96,7 @@ def test_page_of_a_5k_pair_stays_under_2_mb():
 
 
 def test_vertex_errors_average_each_vertex_pairs_and_leave_the_others_empty():
-    from fmatch_cli.view import fill_nearest, heat_colors, vertex_errors
+    from fmatch_cli.outputs.view import fill_nearest, heat_colors, vertex_errors
 
     e = vertex_errors([0.1, 0.3, 0.05], [2, 2, 0], 4)
     np.testing.assert_allclose(e[[0, 2]], [0.05, 0.2])
@@ -109,7 +109,7 @@ def test_vertex_errors_average_each_vertex_pairs_and_leave_the_others_empty():
 
 def test_index_lists_pairs_worst_first_with_failures_last():
     from fmatch_cli.evaluate import PairResult
-    from fmatch_cli.view import index_html
+    from fmatch_cli.outputs.view import index_html
 
     rows = [(PairResult("a", "b", errors=np.array([0.01, 0.03])), "a__b.html"),
             (PairResult("c", "d", error="no prediction"), None),
@@ -120,8 +120,8 @@ def test_index_lists_pairs_worst_first_with_failures_last():
 
 
 def test_page_embeds_the_map_the_colours_of_transfer_and_the_mean_of_eval(tmp_path):
-    from fmatch_cli.transfer import original_arrays, reference_colors
-    from fmatch_cli.mesh import load_mesh
+    from fmatch_cli.outputs.transfer import original_arrays, reference_colors
+    from fmatch_cli.io.mesh import load_mesh
 
     p2p = nearest_map(REST, RUN)
     np.savetxt(tmp_path / "m.txt", p2p, fmt="%d")
@@ -153,8 +153,8 @@ def test_view_bad_input_is_one_line(tmp_path):
 
 
 def test_eval_view_dir_writes_a_page_per_pair_and_an_index_by_error(tmp_path):
-    from fmatch_cli.mesh import load_mesh
-    from fmatch_cli.transfer import original_arrays
+    from fmatch_cli.io.mesh import load_mesh
+    from fmatch_cli.outputs.transfer import original_arrays
 
     data, pred = tmp_path / "data", tmp_path / "pred"
     for sub in ("off", "corres"):
@@ -191,7 +191,7 @@ def test_eval_view_dir_writes_a_page_per_pair_and_an_index_by_error(tmp_path):
 def test_match_view_writes_the_page_of_the_computed_maps(tmp_path):
     from test_train import small_cfg, write_spheres
 
-    from fmatch_cli.train import Trainer
+    from fmatch_cli.train.trainer import Trainer
 
     files = write_spheres(str(tmp_path))
     model = str(tmp_path / "tiny.pt")

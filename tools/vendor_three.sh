@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Re-vendor the pinned three.js build used by `fmatch view` (src/fmatch_cli/web/).
+# Re-vendor the pinned three.js build used by `fmatch view` (src/fmatch_cli/outputs/web/).
 # Needs npm (only for this script; users of fmatch never need it). Usage: tools/vendor_three.sh [VERSION]
 # The version must ship build/three.module.min.js as one self-contained ES module
 # (three.js 0.171 and later split it into several files).
 set -euo pipefail
 VERSION="${1:-0.170.0}"
-DEST="$(cd "$(dirname "$0")/.." && pwd)/src/fmatch_cli/web"
+DEST="$(cd "$(dirname "$0")/.." && pwd)/src/fmatch_cli/outputs/web"
 SCRATCH="$(mktemp -d)"
 trap 'rm -rf "$SCRATCH"' EXIT
 (cd "$SCRATCH" && npm pack --silent "three@$VERSION" >/dev/null && tar xzf "three-$VERSION.tgz")

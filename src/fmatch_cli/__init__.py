@@ -7,7 +7,7 @@ functional map that transports spectral coefficients of functions on B to A.
 Python API (docs/python.md)::
 
     import fmatch_cli
-    res = fmatch_cli.match("a.off", "b.off")     # paths, trimesh.Trimesh, (V, F) or V alone
+    res = fmatch_cli.matching("a.off", "b.off")     # paths, trimesh.Trimesh, (V, F) or V alone
     res.p2p_ab, res.confidence
     m = fmatch_cli.Matcher()                     # models loaded once, for many pairs
 """
@@ -30,6 +30,6 @@ def __getattr__(name):
     if name in ("Matcher", "MatchResult", "Settings", "load_model", "match"):
         return getattr(importlib.import_module(".api", __name__), name)
     try:
-        return importlib.import_module(f".{name}", __name__)  # a submodule: fmatch_cli.cache, ...
+        return importlib.import_module(f".{name}", __name__)  # a submodule: fmatch_cli.spectral.cache, ...
     except ModuleNotFoundError:
         raise AttributeError(f"module 'fmatch_cli' has no attribute '{name}'") from None

@@ -1,7 +1,7 @@
 """The Python API: match two shapes given as paths, trimesh meshes or arrays.
 
     import fmatch_cli
-    res = fmatch_cli.match("a.off", "b.off")
+    res = fmatch_cli.matching("a.off", "b.off")
     res.p2p_ab          # (n_a,) for each vertex of A its vertex of B
     res.confidence, res.info, res.seconds
 
@@ -15,9 +15,9 @@ as a file is (mesh.validate): bad input raises errors.InputError with a one-line
 """
 from __future__ import annotations
 
-from .checkpoint import load_model as _load_model
 from .matching.pipeline import Matcher as _PipelineMatcher
 from .matching.pipeline import MatchResult
+from .nn.checkpoint import load_model as _load_model
 from .settings import Settings
 
 __all__ = ["Matcher", "MatchResult", "Settings", "load_model", "match"]
@@ -30,7 +30,7 @@ class Matcher(_PipelineMatcher):
     def __init__(self, model: str | None = "auto", method: str = "network", tta: int | str | None = "auto",
                  device: str = "auto", cache_dir: str | None = None, settings: Settings | None = None,
                  k: int | None = None):
-        from .train import select_device
+        from .train.trainer import select_device
 
         super().__init__(model=model if method == "network" else None, method=method,
                          tta=tta if method == "network" else None, device=str(select_device(device)),
@@ -43,7 +43,7 @@ def match(a, b, model: str | None = "auto", method: str = "network", tta: int | 
     """Match shape a to shape b (module docstring): a MatchResult with p2p_ab, p2p_ba (with
     both), C_ba, confidence, coverage (for a partial A, or with coverage=True) and info.
     partial: A is a part of B [default: detected]. cache_dir: the spectral cache [default: none;
-    fmatch_cli.cache.default_cache_dir() is the CLI's]. For many pairs keep one Matcher."""
+    fmatch_cli.spectral.cache.default_cache_dir() is the CLI's]. For many pairs keep one Matcher."""
     return Matcher(model, method, tta, device, cache_dir, settings).match(a, b, both=both, partial=partial,
                                                                        coverage=coverage)
 

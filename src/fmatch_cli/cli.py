@@ -38,7 +38,7 @@ def common_options(cache: bool = True, device: bool = True, cache_of: str = "spe
     def decorate(f):
         @functools.wraps(f)
         def wrapper(*args, quiet, **kw):
-            from .cache import default_cache_dir
+            from .spectral.cache import default_cache_dir
 
             _state["quiet"] = quiet
             if cache:
@@ -143,8 +143,8 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
     from rich.console import Console
     from rich.table import Table
 
-    from .mesh import find_meshes
-    from .preprocess import preprocess_files
+    from .io.mesh import find_meshes
+    from .spectral.preprocess import preprocess_files
 
     files = find_meshes(paths)
     if not files:
@@ -245,14 +245,14 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 
     import torch
 
-    from .distributed import TrainJob, is_main_process
-    from .distributed import train as run_training
-    from .train import TrainConfig, bf16_supported, find_split, select_device, training_files, validation_pairs
+    from .train.distributed import TrainJob, is_main_process
+    from .train.distributed import train as run_training
+    from .train.trainer import TrainConfig, bf16_supported, find_split, select_device, training_files, validation_pairs
 
     if not is_main_process():  # torchrun ranks other than 0 print nothing
         quiet = _state["quiet"] = True
     torch.set_num_threads(1)
-    from .io_maps import check_writable
+    from .io.map_files import check_writable
 
     if input_type != "xyz" and "--pose" in _given_options(click.get_current_context()):
         raise click.UsageError("--pose needs --input xyz (WKS input does not depend on rotations)")
@@ -414,13 +414,13 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
     import numpy as np
     import torch
 
-    from .confidence import low_confidence_warning
-    from .io_maps import check_writable, write_map, write_text_atomic
+    from .fmaps.confidence import low_confidence_warning
+    from .io.map_files import check_writable, write_map, write_text_atomic
     from .matching.batch import batch_jobs, resolve_pairs, run_batch
     from .matching.batch import shard as take_shard
     from .matching.pipeline import Matcher
     from .settings import usage_conflicts
-    from .train import select_device
+    from .train.trainer import select_device
 
     torch.set_num_threads(1)
     if both_old:
@@ -526,7 +526,7 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
         else:
             import io
 
-            from .io_maps import write_bytes_atomic
+            from .io.map_files import write_bytes_atomic
 
             buf = io.BytesIO()
             np.save(buf, res.C_ba.astype(np.float32), allow_pickle=False)
@@ -554,7 +554,7 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
 
 def _check_pose_keys(matcher, keys):
     """The matcher, after refusing pose.* settings where no model it may use takes coordinates."""
-    from .pose import uses_pose
+    from .geometry.pose import uses_pose
 
     pose_keys = sorted(k for k in keys if k.startswith("pose."))
     if pose_keys and matcher.method == "network":
@@ -568,8 +568,8 @@ def _check_pose_keys(matcher, keys):
 def _match_view(path, meshes, res):
     """The page of `fmatch match --view`: the map just computed (and B -> A where it was)."""
     from .evaluate import shape_stem
-    from .mesh import load_mesh
-    from .view import pair_page, write_page
+    from .io.mesh import load_mesh
+    from .outputs.view import pair_page, write_page
 
     ma, mb = load_mesh(meshes[0]), load_mesh(meshes[1])
     write_page(path, pair_page(ma, mb, res.p2p_ab, res.p2p_ba, name_a=shape_stem(meshes[0]),
@@ -620,7 +620,7 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
     from rich.table import Table
 
     from . import evaluate as ev
-    from .io_maps import check_writable, read_map, read_pairs
+    from .io.map_files import check_writable, read_map, read_pairs
 
     geo_cache = cache_dir if geodesic == "exact" else None   # Dijkstra is cheaper than its cache
     for p in (csv_path, plot):
@@ -645,7 +645,7 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
         if len(inputs) != 3:
             raise click.UsageError("give A B CORR (or --data/--pairs/--pred-dir for a dataset)")
         check_gt_options(gt_a, gt_b, gt_kind)
-        from .mesh import load_mesh
+        from .io.mesh import load_mesh
 
         path_a, path_b, corr = inputs
         ma, mb = load_mesh(path_a), load_mesh(path_b)
@@ -690,7 +690,7 @@ def eval_(inputs, gt_a, gt_b, gt_kind, geodesic, data, pairs, pred_dir, csv_path
 
 
 def _eval_view_dir(view_dir, data, results, pred_dir, quiet):
-    from .view import dataset_pages
+    from .outputs.view import dataset_pages
 
     with progress(quiet) as bar:
         task = bar.add_task("pages", total=sum(r.ok for r in results), info="")
@@ -724,7 +724,7 @@ def view_cmd(path_a, path_b, corr, out, map_ba, gt_a, gt_b, gt_kind, geodesic, m
     (--gt-a/--gt-b or --gt identity, as fmatch eval takes them) a heat map of the
     geodesic error on A and its mean in the title.
     """
-    from .view import DISPLAY_VERTICES, ERROR_MAX_X100, view_files
+    from .outputs.view import DISPLAY_VERTICES, ERROR_MAX_X100, view_files
 
     if os.path.splitext(out)[1].lower() not in (".html", ".htm"):
         raise click.UsageError(f"-o {out}: use an .html file")
@@ -757,8 +757,8 @@ def transfer_cmd(path_a, path_b, corr, out_dir, out_old, scalar, labels, cmap, p
     OUT_DIR/a_<A>.ply (vertex i of A takes the colour of vertex CORR[i] of B).
     Reads no spectra and runs no network: no --cache-dir or --device.
     """
-    from .io_maps import check_writable
-    from .transfer import transfer as run_transfer
+    from .io.map_files import check_writable
+    from .outputs.transfer import transfer as run_transfer
 
     if out_old is not None:
         if out_dir is not None:

@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .mesh import face_areas
+from .geometry.graphs import edge_graph
+from .io.mesh import face_areas
 
 N_PCK_STEPS = 40
 PCK_MAX = 0.1
@@ -31,24 +32,6 @@ _KEEP_BYTES = 1 << 30       # rows kept in memory for reuse across pairs (float3
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def edge_graph(verts, faces):
-    """Symmetric sparse (n, n) CSR matrix of the mesh edges weighted by Euclidean length."""
-    import scipy.sparse as sp
-
-    from .mesh import unique_edges
-
-    v = np.asarray(verts, dtype=np.float64)
-    n = len(v)
-    e = unique_edges(np.asarray(faces, dtype=np.int64), n)[0]
-    e = e[e[:, 0] != e[:, 1]]
-    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    # csgraph may drop explicit zeros: keep coincident vertices connected.
-    w = np.maximum(w, 1e-12 * max(float(np.ptp(v, axis=0).max()), 1e-300))
-    g = sp.coo_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                 np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
-    return g.tocsr()
 
 
 def geodesic_cache_key(verts, faces, method: str) -> str:
@@ -174,7 +157,7 @@ class GeodesicDistances:
     def _save_disk(self):
         if not self.cache_dir:
             return
-        from .cache import save_npz_atomic
+        from .spectral.cache import save_npz_atomic
 
         try:
             save_npz_atomic(self._cache_path(), {"sources": self._src, "rows": self._rows,
@@ -363,7 +346,7 @@ def write_csv(path, results) -> None:
     import csv
     import io
 
-    from .io_maps import write_text_atomic
+    from .io.map_files import write_text_atomic
 
     cols = ["a", "b", "n_gt", "mean_error_x100", "median_error_x100", "max_error_x100", "auc", "error"]
     buf = io.StringIO()
@@ -385,7 +368,7 @@ def plot_pck(path, curves, title: str = "PCK") -> None:
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    from .io_maps import write_bytes_atomic
+    from .io.map_files import write_bytes_atomic
 
     fig = Figure(figsize=(5, 4), dpi=120)
     ax = fig.add_subplot(111)
@@ -409,7 +392,7 @@ def plot_pck(path, curves, title: str = "PCK") -> None:
 
 def raw_triangles(path) -> np.ndarray:
     """Faces of a mesh file exactly as stored (file order, before any cleaning)."""
-    from . import mesh as meshmod
+    from .io import mesh as meshmod
 
     ext = os.path.splitext(path)[1].lower()
     if ext == ".off":
@@ -432,7 +415,7 @@ def load_ground_truth(mesh_a, mesh_b, gt_a_path=None, gt_b_path=None, identity=F
     of largest weight) for every vertex i of A, gt_b_path must be absent.
     Otherwise both vertex lists (``.vts`` 1-based, ``.txt``/``.npy`` 0-based).
     """
-    from .io_maps import baryc_to_vertices, read_baryc_gt, read_vertex_list
+    from .io.map_files import baryc_to_vertices, read_baryc_gt, read_vertex_list
 
     na, nb = mesh_a.n_original, mesh_b.n_original
     if identity:
@@ -485,8 +468,8 @@ def shape_stem(path) -> str:
 
 def load_dataset_shape(data_dir, name):
     """(Mesh, gt 0-based) of ``data_dir/off/<name>.off`` and ``data_dir/corres/<name>.vts``."""
-    from .io_maps import read_vertex_list
-    from .mesh import load_mesh
+    from .io.map_files import read_vertex_list
+    from .io.mesh import load_mesh
 
     m = load_mesh(os.path.join(data_dir, "off", name + ".off"))
     return m, read_vertex_list(os.path.join(data_dir, "corres", name + ".vts"), n_vertices=m.n_original)
@@ -502,7 +485,7 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
     results come back in the order of ``pairs``. A missing or invalid prediction
     fails only its pair (``PairResult.error``). ``on_pair(result)`` after each pair.
     """
-    from .io_maps import find_prediction, read_map
+    from .io.map_files import find_prediction, read_map
 
     shapes = {}
 
@@ -528,7 +511,7 @@ def evaluate_dataset(data_dir, pairs, pred_dir, method="dijkstra", cache_dir=Non
                 raise InputError(f"ground truth of {a} has {len(gta)} entries but that of {b} has {len(gtb)}")
             pred = find_prediction(pred_dir, a, b)
             if pred is None:
-                from .io_maps import pair_output_name
+                from .io.map_files import pair_output_name
 
                 raise InputError(f"no prediction {os.path.join(pred_dir, pair_output_name(a, b, '.txt'))} "
                                  "(or .npy)")

@@ -14,8 +14,8 @@ from .pipeline import Matcher
 def resolve_pairs(pairs_path: str, data: str | None = None) -> list[tuple[str, str]]:
     """Pairs file lines 'A B': mesh paths (relative to the current folder or to the pairs
     file), or shape names looked up as DATA/off/<name>.off or DATA/<name>.<ext>."""
-    from ..io_maps import _rows, read_text
-    from ..mesh import MESH_EXTENSIONS
+    from ..io.map_files import _rows, read_text
+    from ..io.mesh import MESH_EXTENSIONS
 
     toks, _ = _rows(pairs_path, read_text(pairs_path), 2, "pairs")
     base = os.path.dirname(os.path.abspath(pairs_path))
@@ -63,7 +63,7 @@ def _init_pool_worker(kwargs, partial=None):
 def _run_pair(job):
     """Match one pair and write its outputs; returns (index, error or None, seconds, the map's
     confidence or None)."""
-    from ..io_maps import write_map
+    from ..io.map_files import write_map
 
     idx, a, b, out, out_ba = job
     t0 = time.perf_counter()
@@ -85,7 +85,7 @@ def batch_jobs(pairs, out_dir: str, ext: str = ".txt", both: bool = False):
     Outputs are named from the file stems (<A>__<B>); two pairs whose different files would
     write one output (folders with the same file names) are an InputError, before any work."""
     from ..errors import InputError
-    from ..io_maps import pair_output_name
+    from ..io.map_files import pair_output_name
 
     jobs, writer = [], {}
     for i, (a, b) in enumerate(pairs):

@@ -11,11 +11,20 @@ import dataclasses
 
 import torch
 
-from ..deform import smooth_displacement
-from ..maps import (feature_embedding, feature_p2p, nn_query_both, p2p_to_fmap, search, searches_subset,
-                    target_subset, zoomout, zoomout_both)
+from ..fmaps.maps import (
+    feature_embedding,
+    feature_p2p,
+    nn_query_both,
+    p2p_to_fmap,
+    search,
+    searches_subset,
+    target_subset,
+    zoomout,
+    zoomout_both,
+)
+from ..geometry.deform import smooth_displacement
+from ..geometry.pose import uses_pose
 from ..nn.diffusion_net import ShapeOps
-from ..pose import uses_pose
 from ..settings import DEFAULTS
 
 

@@ -11,11 +11,12 @@ import dataclasses
 import numpy as np
 import torch
 
-from .. import confidence
-from ..anchors import anchored_map, distortion_of, edge_graph, placed_piece, spread_map
-from ..maps import p2p_to_fmap, zoomout
-from ..rigid import map_starts, position_starts, register_part, turn_starts
+from ..fmaps import confidence
+from ..fmaps.maps import p2p_to_fmap, zoomout
+from ..geometry.graphs import edge_graph
+from ..geometry.rigid import map_starts, position_starts, register_part, turn_starts
 from ..settings import DEFAULTS, PartialSettings
+from .anchors import anchored_map, distortion_of, placed_piece, spread_map
 from .network_map import network_p2p
 
 
@@ -31,8 +32,8 @@ def mesh_area(mesh, scale: float | None = None) -> float:
     triangles, an estimate of the area the points sample), so that a point cloud and a mesh
     compare. scale: the spectral unit-area scale of the shape (SpectralShape.scale, whose
     square is 1 / that mass), which saves building the Laplacian again."""
-    from ..mesh import face_areas
-    from ..spectral import laplacian
+    from ..io.mesh import face_areas
+    from ..spectral.basis import laplacian
 
     if not mesh.is_point_cloud:
         return float(face_areas(mesh.vertices, mesh.faces).sum())

@@ -20,18 +20,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .. import axiomatic
-from ..checkpoint import PARTIAL_MODELS, installed_models, load_model
-from ..confidence import map_confidence
-from ..coverage import coverage_mask, coverage_summary
 from ..errors import FmatchError
-from ..losses import partial_diag
-from ..maps import searches_subset, to_original
-from ..model_choice import AUTO, choose_model as pick_model
+from ..fmaps import axiomatic
+from ..fmaps.confidence import map_confidence
+from ..fmaps.maps import searches_subset, to_original
+from ..geometry.pose import CANDIDATES, up_name
+from ..nn.checkpoint import PARTIAL_MODELS, installed_models, load_model
 from ..nn.diffusion_net import ShapeOps
-from ..pose import CANDIDATES, up_name
-from ..preprocess import load_shape
+from ..nn.losses import partial_diag
 from ..settings import DEFAULTS, Settings
+from ..spectral.preprocess import load_shape
+from .coverage import coverage_mask, coverage_summary
+from .model_choice import AUTO
+from .model_choice import choose_model as pick_model
 from .network_map import coord_weight_for, network_p2p
 from .partial import as_map, looks_partial, map_distortions, mesh_area, placed, rigid_rematch
 from .tta import adaptive_tta, test_time_adapt

@@ -13,7 +13,7 @@ import dataclasses
 import torch
 
 from ..errors import FmatchError
-from ..losses import pair_loss, sample_shape
+from ..nn.losses import pair_loss, sample_shape
 from ..settings import DEFAULTS, TTASettings
 
 

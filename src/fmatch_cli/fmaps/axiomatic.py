@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .settings import DEFAULTS, AxiomaticSettings
-from .spectral import wks
+from ..geometry.sampling import farthest_points
+from ..settings import DEFAULTS, AxiomaticSettings
+from ..spectral.basis import wks
 
 _S = DEFAULTS.axiomatic  # every tuned value: settings.AxiomaticSettings
 
@@ -191,20 +192,6 @@ def solve_fmap(s_a: SpectralData, s_b: SpectralData, k0: int = _S.k0, weights=No
     info = dict(k0=k0, descriptors=int(desc_a.shape[1]), orientation_term=use_orient,
                 lbfgs_iterations=int(run["nit"]), energy=float(E))
     return c.reshape(k0, k0), info
-
-
-def farthest_points(points: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
-    """(m,) indices of a farthest-point sample of points (n, d) (Euclidean), from a seeded start."""
-    n = points.shape[0]
-    if m >= n:
-        return np.arange(n)
-    idx = np.empty(m, dtype=np.int64)
-    idx[0] = np.random.default_rng(seed).integers(n)
-    d = ((points - points[idx[0]]) ** 2).sum(1)
-    for i in range(1, m):
-        idx[i] = int(d.argmax())
-        d = np.minimum(d, ((points - points[idx[i]]) ** 2).sum(1))
-    return idx
 
 
 def zoomout_sampled(C_ba, evecs_a, evecs_b, sub_a, sub_b, k_final: int, step: int):

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .settings import DEFAULTS
+from ..settings import DEFAULTS
 
 
 def vertex_areas(verts, faces) -> np.ndarray:
     """(n,) a third of the area of the faces around each vertex (1 each for a point cloud)."""
-    from .mesh import face_areas
+    from ..io.mesh import face_areas
 
     v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if len(f) == 0:
@@ -46,7 +46,7 @@ def _radius(verts_b, faces_b, hits) -> float:
 
 
 def _drop_small_pieces(mask, faces_b, areas, min_piece):
-    from .mesh import components
+    from ..io.mesh import components
 
     inside = faces_b[mask[faces_b].all(axis=1)]
     _, label = components(len(mask), np.concatenate([inside[:, [0, 1]], inside[:, [1, 2]]]))
@@ -73,7 +73,7 @@ def coverage_mask(p2p_ab, verts_b, faces_b, area_fraction: float | None = None, 
     """(n_b,) bool: the vertices of B that A covers under p2p_ab (for each vertex of A a
     vertex of B): the core around the vertices hit, grown to `area_fraction` of B's area
     where given (module docstring)."""
-    from .evaluate import edge_graph
+    from ..geometry.graphs import edge_graph
 
     verts_b = np.asarray(verts_b, dtype=np.float64)
     faces_b = np.asarray(faces_b, dtype=np.int64).reshape(-1, 3)

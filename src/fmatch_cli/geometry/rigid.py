@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .axiomatic import farthest_points
-from .settings import DEFAULTS
+from ..settings import DEFAULTS
+from .sampling import farthest_points
 
 
 @dataclass

@@ -10,19 +10,19 @@ import warnings
 
 import torch
 
-from . import __version__
-from .errors import CheckpointError
-from .nn.model import FMatchModel
+from .. import __version__
+from ..errors import CheckpointError
+from .model import FMatchModel
 
 CHECKPOINT_FORMAT = 1
-SHIPPED_DIR = os.path.join(os.path.dirname(__file__), "models")
+SHIPPED_DIR = os.path.join(os.path.dirname(os.path.dirname(__file__)), "models")  # fmatch_cli/models
 SHIPPED = {"faust": "faust.pt", "smal": "smal.pt", "faust_partial": "faust_partial.pt",
            "smal_partial": "smal_partial.pt"}
 PARTIAL_MODELS = ("faust_partial", "smal_partial")  # for a partial A (Matcher, docs/partial.md)
 
 
 def atomic_torch_save(obj, path: str) -> None:
-    from .io_maps import atomic_output
+    from ..io.map_files import atomic_output
 
     with atomic_output(path, ".pt") as tmp:
         torch.save(obj, tmp)
@@ -101,10 +101,10 @@ def export_model(src: str, dst: str) -> dict:
     return obj["config"]
 
 
-if __name__ == "__main__":  # python -m fmatch_cli.checkpoint export SRC DST
+if __name__ == "__main__":  # python -m fmatch_cli.nn.checkpoint export SRC DST
     import sys
 
     if len(sys.argv) != 4 or sys.argv[1] != "export":
-        sys.exit("usage: python -m fmatch_cli.checkpoint export SRC.pt DST.pt")
+        sys.exit("usage: python -m fmatch_cli.nn.checkpoint export SRC.pt DST.pt")
     cfg = export_model(sys.argv[2], sys.argv[3])
     print(json.dumps(cfg["learned"]), cfg.get("train", {}).get("steps"))

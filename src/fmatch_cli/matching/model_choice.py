@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import torch
 
-from .losses import pair_loss, sample_shape
-from .pose import best_pose, uses_pose
-from .settings import DEFAULTS
+from ..geometry.pose import best_pose, uses_pose
+from ..nn.losses import pair_loss, sample_shape
+from ..settings import DEFAULTS
 
 AUTO = "auto"  # the --model value that chooses per pair
 

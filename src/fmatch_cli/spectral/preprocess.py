@@ -8,10 +8,10 @@ import traceback
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
+from ..errors import FmatchError, InputError
+from ..io.mesh import Mesh, load_mesh, validate
+from .basis import SpectralShape
 from .cache import SpectralCache
-from .errors import FmatchError, InputError
-from .mesh import Mesh, load_mesh, validate
-from .spectral import SpectralShape
 
 
 def read_input(source, name: str | None = None) -> Mesh:

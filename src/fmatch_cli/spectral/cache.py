@@ -18,9 +18,9 @@ import warnings as _warnings
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InputError
-from .mesh import Mesh
-from .spectral import N_WKS, SpectralShape, compute_spectral
+from ..errors import InputError
+from ..io.mesh import Mesh
+from .basis import N_WKS, SpectralShape, compute_spectral
 
 FORMAT_VERSION = 2
 _WARNED: set = set()
@@ -49,7 +49,7 @@ def mesh_key(mesh: Mesh) -> str:
 def save_npz_atomic(path: str, arrays: dict) -> None:
     """Write arrays to `path` through a temporary file in the same folder and rename
     (an unwritable location raises InputError, like every output)."""
-    from .io_maps import atomic_output
+    from ..io.map_files import atomic_output
 
     with atomic_output(path, ".npz") as tmp:
         with open(tmp, "wb") as fh:
@@ -158,7 +158,7 @@ def truncate(s: SpectralShape, k: int) -> SpectralShape:
         return s
     from dataclasses import replace
 
-    from .spectral import wks
+    from .basis import wks
 
     evals, evecs = s.evals[:k], np.ascontiguousarray(s.evecs[:, :k])
     desc = s.wks

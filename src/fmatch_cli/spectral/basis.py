@@ -12,8 +12,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.sparse.csgraph import connected_components
 
-from .errors import InputError
-from .mesh import Mesh, unique_edges
+from ..errors import InputError
+from ..io.mesh import Mesh, unique_edges
 
 N_WKS = 128
 

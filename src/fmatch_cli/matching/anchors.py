@@ -10,42 +10,25 @@ Anchors on one piece tell distances far from it poorly, so a kept map is matched
 (`spread_map`) from anchors spread over the points of A whose images it keeps consistent.
 
 The map is only as good as the isometry: between different shapes it can be worse than the
-network's, and a piece placed mirrored gives a mirrored map. So match.py keeps it only where
+network's, and a piece placed mirrored gives a mirrored map. So matching/partial.py keeps it only where
 two residuals say so: its geodesic distortion (`geodesic_distortion`) against the network
 map's, and the share of A's area it turns over (confidence.orientation).
 
 Direction: p2p_ab (n_a,) gives for each vertex of A a vertex of B. Points (n, 3) float64 rows
-in one frame and unit (B's unit-area frame in match.py); faces (m, 3), empty for a point cloud.
+in one frame and unit (B's unit-area frame in matching/partial.py); faces (m, 3), empty for a point cloud.
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .axiomatic import farthest_points
-from .rigid import RigidFit
-from .settings import DEFAULTS, PartialSettings
+from ..geometry.rigid import RigidFit
+from ..geometry.sampling import farthest_points
+from ..settings import DEFAULTS, PartialSettings
 
 _S = DEFAULTS.partial  # every tuned value: settings.PartialSettings
-
-
-def edge_graph(X: np.ndarray, faces: np.ndarray, neighbours: int = _S.graph_neighbours) -> csr_matrix:
-    """(n, n) symmetric sparse graph of the mesh edges of X (n, 3), weighted by length; for a
-    point cloud (no faces) each point joined to its `neighbours` nearest."""
-    n = len(X)
-    if len(faces):
-        f = np.asarray(faces)
-        i, j = f.ravel(), np.roll(f, -1, axis=1).ravel()
-    else:
-        _, idx = cKDTree(X).query(X, k=min(neighbours + 1, n))
-        i, j = np.repeat(np.arange(n), idx.shape[1] - 1), idx[:, 1:].ravel()
-    edges = np.unique(np.sort(np.stack([i, j], 1), axis=1), axis=0)  # each edge once
-    edges = edges[edges[:, 0] != edges[:, 1]]
-    i, j = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
-    length = np.maximum(np.linalg.norm(X[i] - X[j], axis=1), 1e-12)  # a zero length would read as no edge
-    return coo_matrix((length, (i, j)), shape=(n, n)).tocsr()
 
 
 def placed_piece(fit: RigidFit, G_a: csr_matrix, distance: float = _S.piece_distance) -> np.ndarray:

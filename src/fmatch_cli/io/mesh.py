@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, reading
-from .io_maps import read_text
+from ..errors import InputError, reading
+from .map_files import read_text
 
 MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl", ".glb", ".gltf")
 MAX_GLTF_BYTES = 2 << 30  # a glTF/GLB larger than this is refused before trimesh reads it

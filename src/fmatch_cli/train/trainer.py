@@ -21,14 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .checkpoint import read_checkpoint, save_checkpoint
-from .errors import CheckpointError, FmatchError, InputError
-from .losses import DEFAULT_WEIGHTS, pair_loss, partial_diag, sample_shape
-from .mesh import find_meshes
-from .nn.diffusion_net import ShapeOps
-from .nn.model import FMatchModel
-from .pose import posed, training_frame, uses_pose
-from .preprocess import load_shape
+from ..errors import CheckpointError, FmatchError, InputError
+from ..geometry.pose import posed, training_frame, uses_pose
+from ..io.mesh import find_meshes
+from ..nn.checkpoint import read_checkpoint, save_checkpoint
+from ..nn.diffusion_net import ShapeOps
+from ..nn.losses import DEFAULT_WEIGHTS, pair_loss, partial_diag, sample_shape
+from ..nn.model import FMatchModel
+from ..spectral.preprocess import load_shape
 
 
 @dataclass
@@ -74,7 +74,7 @@ def training_files(data: str, split: str | None = None) -> list[str]:
     is a warning."""
     import warnings
 
-    from .io_maps import read_text
+    from ..io.map_files import read_text
 
     root = os.path.join(data, "off") if os.path.isdir(os.path.join(data, "off")) else data
     if not os.path.isdir(root):
@@ -140,9 +140,9 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
     shard (rank, world): only fill the cache with the parts of index % world == rank (the
     processes of a run share the work, then all read the whole pool); returns [].
     min_area: the smallest share of its shape's area a part keeps (partial_shapes.partial_shape)."""
-    from .cache import SpectralCache
-    from .matching.partial import mesh_area
-    from .mesh import validate
+    from ..io.mesh import validate
+    from ..matching.partial import mesh_area
+    from ..spectral.cache import SpectralCache
     from .partial_shapes import partial_shape
 
     cache, pool, total = SpectralCache(cache_dir), [], len(meshes) * variants
@@ -185,9 +185,9 @@ class Validator:
     """
 
     def __init__(self, pairs, k: int, cache_dir=None, device="cpu"):
-        from .evaluate import GeodesicDistances
-        from .io_maps import read_vertex_list
-        from .mesh import load_mesh
+        from ..evaluate import GeodesicDistances
+        from ..io.map_files import read_vertex_list
+        from ..io.mesh import load_mesh
 
         self.items, geo, ops = [], {}, {}
         for a, b, ga, gb in pairs:
@@ -205,9 +205,9 @@ class Validator:
 
     def errors(self, model) -> list[float]:
         """Each pair's mean geodesic error x100, in the order of the pairs."""
-        from .evaluate import geodesic_errors
-        from .maps import to_original
-        from .matching.network_map import coord_weight_for, network_p2p
+        from ..evaluate import geodesic_errors
+        from ..fmaps.maps import to_original
+        from ..matching.network_map import coord_weight_for, network_p2p
 
         model.eval()
         errs = []
@@ -226,7 +226,7 @@ class Validator:
 
 def validation_pairs(data: str, pairs_file: str) -> list:
     """'A B' names -> (DATA/off/A.off, DATA/off/B.off, DATA/corres/A.vts, DATA/corres/B.vts)."""
-    from .io_maps import read_pairs
+    from ..io.map_files import read_pairs
 
     out = []
     for a, b in read_pairs(pairs_file):
@@ -277,7 +277,7 @@ class Trainer:
     def _init_from(self, path: str):
         """Start from the weights (and learned lambda, gamma) of a checkpoint; the optimiser,
         schedule and step count start afresh (fine-tuning)."""
-        from .checkpoint import load_model
+        from ..nn.checkpoint import load_model
 
         model, _ = load_model(path, self.device)
         if model.config != self.model.config:

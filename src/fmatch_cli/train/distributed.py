@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import FmatchError, TrainingFailed
-from .train import Trainer, TrainConfig, Validator, pair_step_loss, partial_pool, select_device
+from ..errors import FmatchError, TrainingFailed
+from .trainer import TrainConfig, Trainer, Validator, pair_step_loss, partial_pool, select_device
 
 DEFAULT_TIMEOUT = 600.0
 GRACE_SECONDS = 10.0  # how long the others may take to end after one rank failed
@@ -293,7 +293,7 @@ def _spawned_rank(rank: int, world: int, job: TrainJob, init_method: str, queue)
 
 
 def _last_step(out: str) -> str:
-    from .checkpoint import read_checkpoint
+    from ..nn.checkpoint import read_checkpoint
 
     try:
         return f"the last checkpoint {out} is at step {read_checkpoint(out)['train_state']['step']}"

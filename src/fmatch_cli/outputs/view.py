@@ -26,7 +26,6 @@ from importlib import resources
 
 import numpy as np
 
-
 DISPLAY_VERTICES = 50_000    # per shape; above it the shape is decimated for display
 CHECKS = 14                  # checkerboard cells along B's longest principal axis
 ERROR_MAX_X100 = 10.0        # heat map colour bar top (x100, unit area); larger errors saturate
@@ -237,7 +236,7 @@ def page_data(verts_a, faces_a, verts_b, faces_b, p2p_ab, p2p_ba=None, errors=No
 
 
 def _web(name) -> str:
-    return resources.files("fmatch_cli").joinpath("web", name).read_text(encoding="utf-8")
+    return resources.files("fmatch_cli").joinpath("outputs", "web", name).read_text(encoding="utf-8")
 
 
 def _script_safe(text: str) -> str:
@@ -268,7 +267,7 @@ def three_classic_script() -> str:
 
 
 def write_page(path, data: dict, three_src: str | None = None) -> None:
-    from .io_maps import write_text_atomic
+    from ..io.map_files import write_text_atomic
 
     write_text_atomic(path, render_html(data, three_src))
 
@@ -289,9 +288,9 @@ def pair_page(mesh_a, mesh_b, p2p_ab, p2p_ba=None, result=None, gt_a=None, **kw)
 def view_files(path_a, path_b, corr, out, map_ba=None, gt_a=None, gt_b=None, identity=False,
                geodesic="dijkstra", limit=DISPLAY_VERTICES, title=None, vmax_x100=ERROR_MAX_X100) -> dict:
     """`fmatch view`: validate the inputs, write the page; returns a summary."""
-    from . import evaluate as ev
-    from .io_maps import check_writable, read_map
-    from .mesh import load_mesh
+    from .. import evaluate as ev
+    from ..io.map_files import check_writable, read_map
+    from ..io.mesh import load_mesh
 
     check_writable(out)
     ma, mb = load_mesh(path_a), load_mesh(path_b)
@@ -321,8 +320,8 @@ def dataset_pages(data_dir, results, pred_dir, out_dir, limit=DISPLAY_VERTICES,
 
     The pages share one copy of three.js (`THREE_FILE`) in ``out_dir``.
     """
-    from .evaluate import load_dataset_shape
-    from .io_maps import find_prediction, pair_output_name, read_map, write_text_atomic
+    from ..evaluate import load_dataset_shape
+    from ..io.map_files import find_prediction, pair_output_name, read_map, write_text_atomic
 
     os.makedirs(out_dir, exist_ok=True)
     write_text_atomic(os.path.join(out_dir, THREE_FILE), three_classic_script())

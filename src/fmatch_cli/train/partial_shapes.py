@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 MAX_TRIES = 200
 CUT_KEEP, HOLES_KEEP = (0.5, 0.8), (0.6, 0.9)  # default shares of the area a part keeps
@@ -42,8 +42,8 @@ def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=HOLES_KEEP):
     piece left is kept when its area fraction lies within `keep`."""
     from scipy.sparse.csgraph import dijkstra
 
-    from .coverage import vertex_areas
-    from .evaluate import edge_graph
+    from ..geometry.graphs import edge_graph
+    from ..matching.coverage import vertex_areas
 
     verts, faces = _arrays(verts, faces)
     total = _area(verts, faces)
@@ -87,7 +87,7 @@ def _arrays(verts, faces):
 
 
 def _area(verts, faces) -> float:
-    from .mesh import face_areas
+    from ..io.mesh import face_areas
 
     return float(face_areas(verts, faces).sum())
 
@@ -96,7 +96,7 @@ def _accept(verts, faces, inside, total, keep):
     """(kept, faces) of the largest connected piece of the faces with every vertex `inside`
     (n,) bool, by area, when it is open and its share of `total` area lies within `keep`;
     else None."""
-    from .mesh import components, face_areas, unique_edges
+    from ..io.mesh import components, face_areas, unique_edges
 
     n = len(verts)
     f = faces[inside[faces].all(axis=1)]

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from .settings import DEFAULTS, ConfidenceSettings
+from ..settings import DEFAULTS, ConfidenceSettings
 
 NAMES = ("orthogonality", "area", "bijectivity", "orientation")  # the residuals, in the model's order
 _S = DEFAULTS.confidence  # the fitted model and its threshold: settings.ConfidenceSettings
@@ -56,7 +56,7 @@ def orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab) -> float | None:
     on B faces against B's surface normal there; None without faces on either shape."""
     if len(faces_a) == 0 or len(faces_b) == 0:
         return None
-    from .spectral import vertex_normals
+    from ..spectral.basis import vertex_normals
 
     normals_b = vertex_normals(xyz_b, faces_b)
     fa = np.asarray(faces_a)

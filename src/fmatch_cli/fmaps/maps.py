@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .nn.fmap_solver import _RowSolve
-from .settings import DEFAULTS
+from ..nn.fmap_solver import _RowSolve
+from ..settings import DEFAULTS
 
 
 def _chunk(n_cols: int, budget: int = 1 << 22) -> int:
@@ -210,7 +210,7 @@ def search(query, base, faces_b=None, max_targets: int = DEFAULTS.refine.max_tar
 
 def neighbours(faces, n: int) -> torch.Tensor:
     """(n, 1 + max_degree): each vertex itself, then its neighbours (padded with itself)."""
-    from .mesh import unique_edges
+    from ..io.mesh import unique_edges
 
     e = torch.as_tensor(unique_edges(np.asarray(faces, dtype=np.int64), n)[0])
     key = torch.unique(torch.cat([e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0]]))  # sorted, as (i, j)

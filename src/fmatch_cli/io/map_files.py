@@ -27,7 +27,7 @@ import tempfile
 
 import numpy as np
 
-from .errors import InputError, reading
+from ..errors import InputError, reading
 
 MAP_EXTENSIONS = (".txt", ".npy")
 GT_EXTENSIONS = (".vts", ".txt", ".npy")

@@ -202,9 +202,9 @@ def transfer(path_a, path_b, corr_path, out_dir, scalar_path=None, labels_path=N
     / ``a_<stemA>_labels.txt`` (the values pulled back to A's vertices), with png
     ``pair.png``. Nothing is written when an input is invalid.
     """
-    from .errors import InputError
-    from .io_maps import read_labels, read_map, read_scalars, write_bytes_atomic
-    from .mesh import load_mesh
+    from ..errors import InputError
+    from ..io.map_files import read_labels, read_map, read_scalars, write_bytes_atomic
+    from ..io.mesh import load_mesh
 
     if scalar_path is not None and labels_path is not None:
         raise InputError("give either a scalar file or a label file, not both")

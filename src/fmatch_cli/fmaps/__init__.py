@@ -1,0 +1,1 @@
+"""Point maps and functional maps: conversion, ZoomOut, the axiomatic baseline, the map's confidence."""

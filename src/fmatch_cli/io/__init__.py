@@ -1,0 +1,1 @@
+"""Readers and validation of meshes, map and ground-truth files."""

@@ -1,0 +1,1 @@
+"""What users look at: colour-transfer PLYs and PNGs, the HTML viewer."""

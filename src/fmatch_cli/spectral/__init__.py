@@ -1,0 +1,1 @@
+"""The spectral stage: Laplacian, mass, eigenbasis, gradients, WKS, and its cache."""

@@ -1,0 +1,1 @@
+"""Unsupervised training: the trainer, distributed (DDP) runs, training-shape pools."""
