@@ -1,4 +1,4 @@
-"""The Python API (fmatch_cli.matching, Matcher, Settings, load_model) on paths, trimesh meshes,
+"""The Python API (fmatch_cli.match, Matcher, Settings, load_model) on paths, trimesh meshes,
 (vertices, faces) arrays and point clouds; the CLI runs the same pipeline."""
 import numpy as np
 import pytest
@@ -41,10 +41,10 @@ def test_both_directions_and_a_point_cloud(tiny):
 
 
 def test_match_function_and_settings(env):
-    """fmatch_cli.matching with Settings: refine.start=0 gives the feature nearest neighbours
+    """fmatch_cli.match with Settings: refine.start=0 gives the feature nearest neighbours
     (reported), and matches what the CLI writes with --set refine.start=0."""
     settings = fmatch_cli.Settings().replace(**{"refine.start": 0})
-    res = fmatch_cli.matching(env["a"], env["b"], model=env["model"], tta=0, settings=settings, device="cpu",
+    res = fmatch_cli.match(env["a"], env["b"], model=env["model"], tta=0, settings=settings, device="cpu",
                            cache_dir=env["cache"])
     assert res.info["refine"] == 0
     out = f"{env['tmp']}/api_cli.txt"

@@ -7,7 +7,7 @@ functional map that transports spectral coefficients of functions on B to A.
 Python API (docs/python.md)::
 
     import fmatch_cli
-    res = fmatch_cli.matching("a.off", "b.off")     # paths, trimesh.Trimesh, (V, F) or V alone
+    res = fmatch_cli.match("a.off", "b.off")     # paths, trimesh.Trimesh, (V, F) or V alone
     res.p2p_ab, res.confidence
     m = fmatch_cli.Matcher()                     # models loaded once, for many pairs
 """

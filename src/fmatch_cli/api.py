@@ -1,7 +1,7 @@
 """The Python API: match two shapes given as paths, trimesh meshes or arrays.
 
     import fmatch_cli
-    res = fmatch_cli.matching("a.off", "b.off")
+    res = fmatch_cli.match("a.off", "b.off")
     res.p2p_ab          # (n_a,) for each vertex of A its vertex of B
     res.confidence, res.info, res.seconds
 
