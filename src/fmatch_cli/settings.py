@@ -1,10 +1,24 @@
 """Every tuned value of inference, in one typed tree.
 
-`Settings()` is what `fmatch match` runs with. Each field's comment says what it is and on which
-validation data it was chosen (validation pairs of *training* shapes only; docs/defaults.md and
-experiments/ have the tables). The CLI reads its defaults from here, `--set section.key=VALUE`
-and `--config FILE.toml` override fields, and `--print-config` prints the effective tree.
+`Settings()` is what `fmatch match` runs with. Each field's comment says what it is and, after
+the semicolon, the validation data it was chosen on: pairs of *training* shapes only, named by
+these tags (docs/defaults.md and experiments/ have the tables):
 
+    [refine-val]  bench/val_pairs/faust_train.txt and smal_train.txt: 10 FAUST_r and 10 SMAL_r
+                  training pairs (bench/accuracy.py --val; docs/defaults.md)
+    [tta-val]     the same pairs with the shipped and the human model on animals, and 14 pairs of
+                  SMAL_r training shapes held out of a second animal model (docs/tta.md)
+    [smal-train]  bench/val_pairs/smal_train.txt and smal_train_check.txt: 20 SMAL_r training
+                  pairs (docs/pose.md)
+    [parts-val]   60 cut and holed parts of FAUST_r and SMAL_r training shapes matched to their own
+                  shape turned, another pose and other shapes (bench/partial_val.py; docs/partial.md)
+    [conf-val]    the confidence model's fit (bench/confidence.py --split val; docs/confidence.md)
+    [zoomout-val] bench/val_pairs/faust_zoomout.txt and faust_zoomout_check.txt: 10 and 60 FAUST_r
+                  training pairs (docs/axiomatic.md)
+    [cost]        a bound on time or memory, not an accuracy choice
+
+The CLI reads its defaults from here, `--set section.key=VALUE` and `--config FILE.toml`
+override fields, and `--print-config` prints the effective tree (docs/cli.md lists every key).
 This module is a leaf: it imports nothing of the package but errors.py, so any layer may read
 its defaults.
 """
@@ -21,138 +35,139 @@ from .errors import UsageError
 class RefineSettings:
     """The network map's refinement: ZoomOut with the features joined to the spectral embedding."""
 
-    start: int = 40                # eigenfunctions ZoomOut starts from (0: feature nearest neighbours); faust_train/smal_train, docs/defaults.md
-    step: int = 80                 # eigenfunctions added per iteration (40, 120, 200); same validation
-    feature_weight: float = 6.0    # features' weight in the searches (0: plain ZoomOut); same validation
-    feature_axes: int = 32         # the features' principal axes joined to the embedding; same validation
-    both_ways: bool = True         # refine A -> B and B -> A from one averaged map (full pairs up to max_targets); same validation
-    transport: bool = True         # the both-ways refinement ends with the entropic transport plan; same validation
-    transport_eps: float = 0.3     # the plan's entropy, times the median nearest squared distance; chosen with `transport`
-    transport_iters: int = 30      # its Sinkhorn iterations; chosen with `transport`
-    max_targets: int = 20000       # larger shapes are searched from a subset and over edges (cost bound, not accuracy)
+    start: int = 40                # eigenfunctions ZoomOut starts from (0: feature nearest neighbours); [refine-val]
+    step: int = 80                 # eigenfunctions added per iteration (40, 120, 200); [refine-val]
+    feature_weight: float = 6.0    # the features' weight in the searches (0: plain ZoomOut); [refine-val]
+    feature_axes: int = 32         # the features' principal axes joined to the embedding; [refine-val]
+    both_ways: bool = True         # refine A -> B and B -> A from one averaged map (full pairs); [refine-val]
+    transport: bool = True         # end the both-ways refinement with the entropic transport plan; [refine-val]
+    transport_eps: float = 0.3     # the plan's entropy, times the median nearest squared distance; [zoomout-val]
+    transport_iters: int = 30      # the plan's Sinkhorn iterations; [zoomout-val]
+    max_targets: int = 20000       # a larger shape is searched from a subset and over its edges, one way; [cost]
 
 
 @dataclass
 class PoseSettings:
-    """Coordinate-input (canonical-pose) models: coordinates in the map's searches (docs/pose.md)."""
+    """Coordinate-input (canonical-pose) models: coordinates in the map's searches (docs/pose.md).
+    A deformation stage (modes, weight) moves A along the map by its displacement low-passed to
+    that many eigenfunctions, then refines again with the coordinates at that weight."""
 
-    coord_weight: float = 1.0      # canonical-pose coordinates in the searches; held-out SMAL_r training shapes
-    deform: bool = True            # the deformation refinement, full pairs up to refine.max_targets vertices
-    deform_stages: list = field(default_factory=lambda: [[30, 128.0], [100, 256.0]])  # (eigenfunctions of the displacement, coordinate weight) per stage; 20 SMAL_r training pairs
-    partial_deform: bool = False   # the deformation refinement for a partial A too; partial validation parts: too little gain
-    partial_any_up: bool = False   # a partial A's frames: any principal axis up, not only the second; partial validation parts
+    coord_weight: float = 1.0      # the canonical-pose coordinates' weight in the searches; [tta-val], [parts-val]
+    deform: bool = True            # the deformation refinement, full pairs up to refine.max_targets; [smal-train]
+    deform_stages: list = field(default_factory=lambda: [[30, 128.0], [100, 256.0]])  # (modes, weight); [smal-train]
+    partial_deform: bool = False   # the deformation refinement for a partial A too; [parts-val]
+    partial_any_up: bool = False   # a partial A's frames: any principal axis up, not only the second; [parts-val]
 
 
 @dataclass
 class TTASettings:
-    """Test-time adaptation (docs/tta.md). `fmatch match --tta auto` runs the adaptive rule:
-    a full pair's map of the trained weights at least `confident` is kept; a less confident
-    one adapts far_scope for doubtful_steps steps and, with `select`, the less distorted of
-    the two maps is written. Without the confidence test (confident none) the first loss
-    decides: below far_loss near_scope adapts up to max_steps, above it far_scope up to
-    far_max_steps, each stopping where the loss stops falling (window, min_drop)."""
+    """Test-time adaptation (docs/tta.md). `--tta auto`: a full pair's map of the trained weights
+    at least `confident` is kept; a less confident one adapts far_scope for doubtful_steps steps
+    and, with `select`, the less distorted of the two maps is written. A part adapts where it is
+    not placed on B. Without the confidence test (confident none) the first loss decides: below
+    far_loss near_scope adapts up to max_steps, above it far_scope up to far_max_steps, each
+    stopping where the loss stops falling (window, min_drop). `--tta N`: N steps of `scope`."""
 
-    scope: str = "last"            # weights a fixed `--tta N` adapts: last (output layer, solver), head (+ last block), all
-    sample: int = 1000             # vertices per shape in each step's loss; as in training
-    lr: float = 1e-3               # Adam's learning rate; the training's first rate
-    window: int = 3                # the plateau test's window (steps); faust_train/smal_train, docs/tta.md
-    min_drop: float = 0.02         # ... its smallest relative fall of the loss; same validation
-    max_steps: int = 30            # budget with near_scope; same validation
-    far_loss: float = 670.0        # first loss above which far_scope adapts (in-domain 56-595, out-of-domain 760-1310); same validation
-    far_scope: str = "head"        # scope far from training; smal_train with the FAUST model
-    far_max_steps: int = 60        # budget with far_scope; same validation
-    near_scope: str = "last"       # scope near training; faust_train/smal_train
-    confident: float | None = 0.5  # a full pair's map at least this confident is kept unadapted (none: no test); held-out SMAL_r training shapes
-    doubtful_steps: int = 60       # far_scope steps after a map below `confident`; same validation
-    select: bool = True            # after a doubtful map keep the less distorted of the two; 13 doubtful maps of SMAL_r training pairs
+    scope: str = "last"            # weights a fixed --tta N adapts: last (output layer, solver), head, all; [tta-val]
+    sample: int = 1000             # vertices per shape in each step's loss; [tta-val]
+    lr: float = 1e-3               # Adam's learning rate (the training's first); [tta-val]
+    window: int = 3                # the plateau test's window (steps); [tta-val]
+    min_drop: float = 0.02         # the plateau test's smallest relative fall of the loss; [tta-val]
+    max_steps: int = 30            # step budget with near_scope; [tta-val]
+    far_loss: float = 670.0        # first loss above which far_scope adapts; [tta-val]
+    far_scope: str = "head"        # scope far from training (the last block, output layer, solver); [tta-val]
+    far_max_steps: int = 60        # step budget with far_scope; [tta-val]
+    near_scope: str = "last"       # scope near training; [tta-val]
+    confident: float | None = 0.5  # a full pair's map this confident is kept unadapted (none: no test); [tta-val]
+    doubtful_steps: int = 60       # far_scope steps after a map below `confident`; [tta-val]
+    select: bool = True            # after a doubtful map keep the less distorted of the two; [tta-val]
 
 
 @dataclass
 class PartialSettings:
     """A partial A (docs/partial.md): detection, rigid placement on B, the anchored map."""
 
-    area_ratio: float = 0.9        # an open A under this share of B's area is partial; FAUST_r training cuts, docs/defaults.md
-    rigid: bool = True             # register A rigidly onto B; 60 cut and holed FAUST_r/SMAL_r training parts (bench/partial_val.py)
-    rigid_residual: float = 1.3    # the fit is trusted below this residual (B's vertex spacings); same 60 parts
-    rigid_weight: float = 256.0    # then the placed coordinates' weight in the searches; same 60 parts
-    rigid_enough: float = 0.5      # below this residual from the map's starts no rotations are tried; same 60 parts
-    rigid_positions: int = 16      # then the cube's 24 turns at this many places over B (0: not); same 60 parts
-    rigid_rounds: list = field(default_factory=lambda: [[200, 10, 24], [400, 20, 4], [2000, 50, 1]])  # ICP rounds (points, iterations, starts kept); cost bound, same 60 parts
-    anchored: bool = True          # where A is not placed: its largest piece placed and the rest matched by anchors; same 60 parts
-    anchored_keep: float = 0.5     # the piece's fit trimmed to this share of A; same 60 parts
-    anchored_share: float = 0.4    # ... and scored by this quantile of its distances; same 60 parts
-    anchored_positions: int = 16   # the piece searched again from this many places over B (0: not); same 60 parts
-    anchored_distortion: float = 0.5   # kept where its distortion is under this times the network map's; same 60 parts
-    anchored_orientation: float = 0.25  # ... and under this share of A turns over; same 60 parts
-    anchored_spread: int = 32      # a kept map matched again from this many anchors over all of A (0: not); same 60 parts
-    anchored_zoom: list = field(default_factory=lambda: [20, 100])  # then one-way ZoomOut over these eigenfunctions; same 60 parts
-    anchors: int = 16              # anchors on the placed piece; same 60 parts
-    piece_distance: float = 1.0    # a point of A within this many B spacings of B belongs to the piece; same 60 parts
-    anchor_distance: float = 0.5   # anchors preferred among the piece's points closer than this; same 60 parts
-    distortion_sources: int = 48   # farthest points of A the geodesic distortion is measured from; same 60 parts
-    consistency_samples: int = 300  # points of A tested for mutual-distance agreement (spread pass); same 60 parts
-    consistency_budget: float = 6e6  # ... fewer on large shapes: samples x (n_a + n_b) at most (cost bound)
-    consistency_min: int = 50      # ... and none (no spread pass) below this many (cost bound)
-    consistency_tolerance: float = 0.1  # agreement: distances within this share of A's mean distance; same 60 parts
-    graph_neighbours: int = 8      # a point cloud's graph: each point to its nearest this many
+    area_ratio: float = 0.9        # an open A under this share of B's area is partial; [refine-val] cuts
+    rigid: bool = True             # register A rigidly onto B; [parts-val]
+    rigid_residual: float = 1.3    # the fit is trusted below this residual (B's vertex spacings); [parts-val]
+    rigid_weight: float = 256.0    # then the placed coordinates' weight in the searches; [parts-val]
+    rigid_enough: float = 0.5      # below this residual from the map's starts no rotations are tried; [parts-val]
+    rigid_positions: int = 16      # then the cube's 24 turns at this many places over B (0: not); [parts-val]
+    rigid_rounds: list = field(default_factory=lambda: [[200, 10, 24], [400, 20, 4], [2000, 50, 1]])  # ICP; [cost]
+    anchored: bool = True          # where A is not placed: its largest piece placed, the rest by anchors; [parts-val]
+    anchored_keep: float = 0.5     # the piece's fit trimmed to this share of A; [parts-val]
+    anchored_share: float = 0.4    # the piece's fit scored by this quantile of its distances; [parts-val]
+    anchored_positions: int = 16   # the piece searched again from this many places over B (0: not); [parts-val]
+    anchored_distortion: float = 0.5   # kept where its distortion is under this times the network map's; [parts-val]
+    anchored_orientation: float = 0.25  # ... and under this share of A turns over; [parts-val]
+    anchored_spread: int = 32      # a kept map matched again from this many anchors over all of A (0: not); [parts-val]
+    anchored_zoom: list = field(default_factory=lambda: [20, 100])  # then one-way ZoomOut from/to; [parts-val]
+    anchors: int = 16              # anchors on the placed piece; [parts-val]
+    piece_distance: float = 1.0    # a point within this many B spacings of B belongs to the piece; [parts-val]
+    anchor_distance: float = 0.5   # anchors preferred among the piece's points closer than this; [parts-val]
+    distortion_sources: int = 48   # farthest points of A the geodesic distortion is measured from; [parts-val]
+    consistency_samples: int = 300  # points of A tested for mutual-distance agreement; [parts-val]
+    consistency_budget: float = 6e6  # fewer on large shapes: samples x (n_a + n_b) at most; [cost]
+    consistency_min: int = 50      # no spread pass below this many samples; [cost]
+    consistency_tolerance: float = 0.1  # agreement: distances within this share of A's mean distance; [parts-val]
+    graph_neighbours: int = 8      # a point cloud's graph joins each point to this many nearest; [parts-val]
 
 
 @dataclass
 class ConfidenceSettings:
     """The map's confidence: a logistic model of four residuals (docs/confidence.md)."""
 
-    low: float = 0.5               # `fmatch match` warns below this
-    good_error: float = 5.0        # the model's "good map": mean geodesic error x100 below this
-    k_ortho: int = 50              # eigenfunctions of the orthogonality residual; bench/confidence.py --split val
-    intercept: float = -6.869      # fitted by bench/confidence.py --split val (validation pairs of training shapes)
-    weights: dict = field(default_factory=lambda: dict(orthogonality=-0.956, area=0.0, bijectivity=-0.445,
-                                                       orientation=-1.394))  # same fit
-    floors: dict = field(default_factory=lambda: dict(orthogonality=1e-2, area=1e-2, bijectivity=1e-3,
-                                                      orientation=1e-3))  # log(residual + floor); same fit
-    typical: dict = field(default_factory=lambda: dict(orthogonality=0.3, area=0.2, bijectivity=0.01,
-                                                       orientation=0.01))  # a residual that cannot be computed; same fit
+    low: float = 0.5               # `fmatch match` warns below this, and --tta auto adapts; [tta-val]
+    good_error: float = 5.0        # the model's "good map": mean geodesic error x100 below this; [conf-val]
+    k_ortho: int = 50              # eigenfunctions of the orthogonality residual; [conf-val]
+    intercept: float = -6.869      # the logistic model's intercept; [conf-val]
+    weights: dict = field(default_factory=lambda: dict(
+        orthogonality=-0.956, area=0.0, bijectivity=-0.445, orientation=-1.394))  # one per residual; [conf-val]
+    floors: dict = field(default_factory=lambda: dict(
+        orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3))  # log(residual + floor); [conf-val]
+    typical: dict = field(default_factory=lambda: dict(
+        orthogonality=0.3, area=0.2, bijectivity=0.01, orientation=0.01))  # for a missing residual; [conf-val]
 
 
 @dataclass
 class CoverageSettings:
     """The region of B a partial A covers (docs/partial.md)."""
 
-    factor: float = 2.5            # B's vertices within this many spacings of an image; bench/coverage.py on training parts
-    min_piece: float = 0.05        # covered pieces under this share of the region are dropped; same validation
+    factor: float = 2.5            # B's vertices within this many spacings of an image; [parts-val] (bench/coverage.py)
+    min_piece: float = 0.05        # covered pieces under this share of the region are dropped; [parts-val]
 
 
 @dataclass
 class ModelChoiceSettings:
     """`--model auto`: the shipped model with the lowest unsupervised loss on the pair (docs/model-choice.md)."""
 
-    sample: int = 1000             # vertices per shape in the loss; as TTA's
+    sample: int = 1000             # vertices per shape in the loss; [tta-val]
 
 
 @dataclass
 class AxiomaticSettings:
-    """`--method zoomout`: WKS + the BCICP energy + ZoomOut, several starts (docs/axiomatic.md);
-    chosen on FAUST_r validation pairs of training shapes (bench/val_pairs/faust_zoomout.txt)."""
+    """`--method zoomout`: WKS, the BCICP energy solved from several starts, ZoomOut (docs/axiomatic.md)."""
 
-    k0: int = 30                   # size of a solved map; 10 validation pairs
-    descriptors: int = 100         # WKS energies computed; 10 validation pairs
-    descriptor_step: int = 5       # every this-th kept; 10 validation pairs
-    wks_eigenpairs: int = 50       # eigenpairs the descriptors are built from; 10 validation pairs
-    weights: list = field(default_factory=lambda: [1.0, 1e-2, 1e-1, 1.0])  # descriptor, Laplacian, descriptor commutativity, orientation; 10 validation pairs
-    mask: str = "resolvent"        # the Laplacian commutativity's penalty; 10 validation pairs
-    lbfgs_iters: int = 300         # L-BFGS iterations per start
-    wide_eigenpairs: int = 128     # the wide energy's WKS eigenpairs; 60 validation pairs
-    wide_step: int = 2             # ... every this-th of its energies kept; 60 validation pairs
-    wide_weights: list = field(default_factory=lambda: [1.0, 0.1, 1.0, 1.0])  # ... its weights; 60 validation pairs
-    start_sizes: list = field(default_factory=lambda: [20, 25, 30, 35])  # sizes k0 of the starts; 60 validation pairs
-    start_weights: dict = field(default_factory=lambda: dict(orthogonality=1.0, area=1.0, bijectivity=1.0,
-                                                             orientation=0.25))  # residuals' weights ranking a pair's starts; 60 validation pairs
-    stop_score: float = 9.4        # starts stop at the first, from min_starts on, scoring this; 60 validation pairs
-    min_starts: int = 2            # same validation
-    k_final: int = 200             # ZoomOut's last size
-    zoom_step: int = 5             # eigenfunctions added per ZoomOut iteration; 10 validation pairs
-    samples: int = 1000            # farthest-point samples per shape for ZoomOut's sizes before the last
-    rezoom_start: int = 50         # the kept map's Sinkhorn ZoomOut from this many eigenfunctions; 60 validation pairs
-    rezoom_step: int = 20          # ... this many more each iteration; same validation
+    k0: int = 30                   # size of a solved map; [zoomout-val]
+    descriptors: int = 100         # WKS energies computed; [zoomout-val]
+    descriptor_step: int = 5       # every this-th kept; [zoomout-val]
+    wks_eigenpairs: int = 50       # eigenpairs the descriptors are built from; [zoomout-val]
+    weights: list = field(default_factory=lambda: [1.0, 1e-2, 1e-1, 1.0])  # the energy's four terms; [zoomout-val]
+    mask: str = "resolvent"        # the Laplacian commutativity's penalty; [zoomout-val]
+    lbfgs_iters: int = 300         # L-BFGS iterations per start; [cost]
+    wide_eigenpairs: int = 128     # the wide energy's WKS eigenpairs; [zoomout-val]
+    wide_step: int = 2             # every this-th of its energies kept; [zoomout-val]
+    wide_weights: list = field(default_factory=lambda: [1.0, 0.1, 1.0, 1.0])  # the wide energy's terms; [zoomout-val]
+    start_sizes: list = field(default_factory=lambda: [20, 25, 30, 35])  # sizes k0 of the starts; [zoomout-val]
+    start_weights: dict = field(default_factory=lambda: dict(
+        orthogonality=1.0, area=1.0, bijectivity=1.0, orientation=0.25))  # ranking a pair's starts; [zoomout-val]
+    stop_score: float = 9.4        # the starts stop at the first, from min_starts on, scoring this; [zoomout-val]
+    min_starts: int = 2            # starts always tried; [zoomout-val]
+    k_final: int = 200             # ZoomOut's last size; [zoomout-val]
+    zoom_step: int = 5             # eigenfunctions added per ZoomOut iteration; [zoomout-val]
+    samples: int = 1000            # farthest-point samples per shape for ZoomOut's smaller sizes; [cost]
+    rezoom_start: int = 50         # the kept map's Sinkhorn ZoomOut from this many eigenfunctions; [zoomout-val]
+    rezoom_step: int = 20          # ... this many more each iteration; [zoomout-val]
 
 
 @dataclass
@@ -389,5 +404,6 @@ def usage_conflicts(settings: Settings, given: set, method: str = "network", tta
     elif not settings.partial.anchored:
         unused = [k for k in sections("partial") if k.startswith("partial.anchored_")]
         if unused:
-            problems.append(f"{', '.join(unused)}: settings of the anchored map, which partial.anchored=false turns off")
+            problems.append(f"{', '.join(unused)}: settings of the anchored map, which partial.anchored=false "
+                            "turns off")
     return problems
