@@ -6,6 +6,7 @@ import tempfile
 import unittest
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
@@ -345,6 +346,7 @@ class TestMatchMechanics(unittest.TestCase):
 @unittest.skipUnless(os.path.exists(os.path.join(SHIPPED_DIR, SHIPPED["faust"])),
                      "the shipped model is not installed (src/fmatch_cli/models/faust.pt)")
 class TestShippedModel(unittest.TestCase):
+    @pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
     def test_example_humans_match_with_low_error(self):
         """CC0 human rest -> run pose (same vertex order: the ground truth is the identity): the
         shipped model beats the training-free path (--method zoomout), in mean error and in the
@@ -407,6 +409,7 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(errs[None], 0.5)
         self.assertLess(errs[None], errs[0])
 
+    @pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
     def test_a_part_in_another_pose_is_matched_by_its_anchored_piece(self):
         """A bumpy plate folded along a line, cut short, turned and moved, matched to the flat
         plate (a part in another pose: no one rigid motion places it, residual ~2 vertex

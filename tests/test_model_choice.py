@@ -1,6 +1,7 @@
 """model_choice: the shipped model whose unsupervised loss on a pair is lowest."""
 import os
 
+import pytest
 import torch
 
 from fmatch_cli.nn.checkpoint import PARTIAL_MODELS, installed_models, load_model
@@ -44,6 +45,7 @@ def test_auto_picks_the_human_model_for_people(tmp_path):
     assert Matcher("smal", tta=0, cache_dir=str(tmp_path / "cache")).match(a, b).info["model"] == "smal"
 
 
+@pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
 def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     """With shipped partial-shape models installed, `--model auto` chooses among them for a
     partial A and among the full-shape models otherwise; a named model is used as it is."""

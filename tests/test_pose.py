@@ -5,6 +5,7 @@ import math
 import os
 
 import numpy as np
+import pytest
 import torch
 
 from fmatch_cli.nn.checkpoint import save_checkpoint
@@ -139,6 +140,7 @@ def test_jitter_is_a_small_rotation_and_scaling():
     assert 0 < float((noisy - xyz).abs().max()) <= 0.05 + 1e-6  # noise clipped at 0.05
 
 
+@pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
 def test_a_canonical_pose_model_gives_the_same_map_in_any_orientation(tmp_path):
     """An (untrained) canonical-pose xyz model: the pair rotated at random, scaled and moved is
     matched exactly as the pair as stored, and the frames chosen are reported."""

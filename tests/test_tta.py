@@ -12,6 +12,7 @@ import unittest
 from unittest import mock
 
 import numpy as np
+import pytest
 import torch
 from click.testing import CliRunner
 
@@ -194,6 +195,7 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertEqual(r.exit_code, 0, r.output)
         self.assertIn("the trained weights' map kept (less distorted)", r.stderr)
 
+    @pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
     def test_cli_json_shows_the_rule_and_refuses_a_bad_value(self):
         out = os.path.join(self.tmp.name, "m.txt")
         base = [sys.executable, "-m", "fmatch_cli.cli", "match", self.files[0], self.files[0], "-o", out,
