@@ -50,7 +50,8 @@ def compare(out, other):
         name = os.path.basename(f)[:-4]
         a, b = np.load(os.path.join(other, name + ".npy")), np.load(f)
         ia, ib = summary(os.path.join(other, name + ".json")), summary(os.path.join(out, name + ".json"))
-        keys = [k for k in sorted(set(ia) | set(ib)) if k not in ("seconds", "outputs") and ia.get(k) != ib.get(k)]
+        keys = [k for k in sorted(set(ia) | set(ib))
+                if k not in ("seconds", "outputs", "a", "b") and ia.get(k) != ib.get(k)]  # a, b: the input paths
         same &= bool((a == b).all()) and not keys
         print(f"{name:24s} vertices differing {int((a != b).sum()):5d}   --json entries differing: {keys or 'none'}")
     print("the same maps and entries" if same else "DIFFERENT")

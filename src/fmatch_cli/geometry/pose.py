@@ -90,12 +90,12 @@ def up_name(u: int) -> str:
 
 
 @torch.no_grad()
-def best_pose(model, ops_a, ops_b, loss_fn, any_up_a: bool = False) -> tuple:
+def best_pose(model, ops_a, ops_b, loss_fn, any_up_a: bool = False, with_features: bool = False) -> tuple:
     """(ops_a', ops_b', loss, (i, j)): A and B in the candidate frames i, j (CANDIDATES: up
     either way) whose loss_fn(model, F_a, F_b, ops_a', ops_b') is lowest; 2 + 2 feature
     passes, 4 losses. any_up_a (a partial A, whose principal axes need not keep the full
     shape's order): A's candidates are axis_frames, any principal axis up (i indexes them);
-    6 + 2 feature passes, 12 losses."""
+    6 + 2 feature passes, 12 losses. with_features: also (F_a, F_b) of those frames."""
     frames_a = axis_frames(ops_a.xyz, ops_a.mass) if any_up_a else principal_frames(ops_a.xyz, ops_a.mass, CANDIDATES)
     cand_a = [posed(ops_a, R) for R in frames_a]
     cand_b = [posed(ops_b, R) for R in principal_frames(ops_b.xyz, ops_b.mass, CANDIDATES)]
@@ -107,4 +107,6 @@ def best_pose(model, ops_a, ops_b, loss_fn, any_up_a: bool = False) -> tuple:
         if best is None or loss < best[0]:
             best = (loss, i, j)
     loss, i, j = best
+    if with_features:
+        return cand_a[i], cand_b[j], loss, (i, j), (F_a[i], F_b[j])
     return cand_a[i], cand_b[j], loss, (i, j)

@@ -23,8 +23,9 @@ AUTO = "auto"  # the --model value that chooses per pair
 @torch.no_grad()
 def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAULTS.model_choice.sample, seed: int = 0,
                any_up_a: bool = False) -> dict:
-    """{name: (loss, ops_a, ops_b, pose)}: each model's unsupervised loss on the pair A, B
-    (module docstring) and the shapes as that model sees them. For a canonical-pose model
+    """{name: (loss, ops_a, ops_b, pose, (F_a, F_b))}: each model's unsupervised loss on the pair
+    A, B (module docstring), the shapes as that model sees them and its features of them (n, c)
+    each. For a canonical-pose model
     (pose.py) the loss is the lowest over the 2 x 2 frame pairs (6 x 2 with any_up_a: any
     principal axis of A up, pose.best_pose), pose = (frame of A, frame of B); otherwise pose is
     None. partial_a: the diagonal target (k,) when A is a partial shape of B."""
@@ -38,11 +39,12 @@ def pair_poses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAULT
     out = {}
     for name, model in models.items():
         if uses_pose(model):
-            o_a, o_b, loss, pose = best_pose(model, ops_a, ops_b, loss_fn, any_up_a)
+            o_a, o_b, loss, pose, feats = best_pose(model, ops_a, ops_b, loss_fn, any_up_a, with_features=True)
         else:
             o_a, o_b, pose = ops_a, ops_b, None
-            loss = float(loss_fn(model, model.features(ops_a), model.features(ops_b), ops_a, ops_b))
-        out[name] = (round(float(loss), 2), o_a, o_b, pose)
+            feats = (model.features(ops_a), model.features(ops_b))
+            loss = float(loss_fn(model, *feats, ops_a, ops_b))
+        out[name] = (round(float(loss), 2), o_a, o_b, pose, feats)
     return out
 
 
@@ -53,11 +55,11 @@ def pair_losses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAUL
 
 def choose_model(models: dict, ops_a, ops_b, partial_a=None, any_up_a: bool = False,
                  sample: int = DEFAULTS.model_choice.sample) -> tuple:
-    """(name, {name: loss} or None, ops_a, ops_b, pose): the model with the lowest pair loss
-    and the shapes as it sees them (pair_poses). One model without a pose to choose is taken
-    as it is, with no losses computed."""
+    """(name, {name: loss} or None, ops_a, ops_b, pose, (F_a, F_b) or None): the model with the
+    lowest pair loss, the shapes as it sees them and its features of them (pair_poses). One
+    model without a pose to choose is taken as it is, with no losses or features computed."""
     if len(models) == 1 and not uses_pose(next(iter(models.values()))):
-        return next(iter(models)), None, ops_a, ops_b, None
+        return next(iter(models)), None, ops_a, ops_b, None, None
     scored = pair_poses(models, ops_a, ops_b, partial_a, sample, any_up_a=any_up_a)
     name = min(scored, key=lambda n: scored[n][0])
     return (name, {n: v[0] for n, v in scored.items()}) + scored[name][1:]

@@ -90,6 +90,7 @@ class PairState:
     diag_a: object = None           # a partial A's diagonal loss target (k,)
     map_opts: dict = field(default_factory=dict)   # network_p2p's options
     test_first: bool = False        # the TTA rule reads the trained weights' map before adapting
+    trained_features: tuple | None = None  # (F_a, F_b) of the trained weights, from choose_model
     F_a: object = None
     F_b: object = None
     p2p_ab: object = None
@@ -201,8 +202,8 @@ def choose_model(state: PairState, m: Matcher) -> PairState:
         state.a.ops = state.a.ops.at_area(min(state.area_ratio, 1.0))
     models = m.partial_models if state.partial else m.models
     any_up = bool(state.partial) and s.pose.partial_any_up
-    name, losses, state.a.ops, state.b.ops, pose = pick_model(models, state.a.ops, state.b.ops, state.diag_a,
-                                                              any_up_a=any_up, sample=s.model_choice.sample)
+    name, losses, state.a.ops, state.b.ops, pose, state.trained_features = pick_model(
+        models, state.a.ops, state.b.ops, state.diag_a, any_up_a=any_up, sample=s.model_choice.sample)
     if losses is not None and len(losses) > 1:
         info["model_losses"] = losses
     info["model"] = state.model_name = name
@@ -235,23 +236,29 @@ REPORTED_OPTIONS = ("refine", "feature_weight", "bijective", "sinkhorn", "coord_
 
 
 def features(state: PairState, m: Matcher) -> PairState:
-    """The network's features of both shapes: of the trained weights where the TTA rule reads
-    their map first (a full pair with the confidence test; a part with the rigid registration),
-    else of the weights adapted by the rule or by a fixed number of steps."""
+    """The network's features of both shapes: of the trained weights (from choose_model's pass
+    where it made one) with --tta 0 and where the TTA rule reads their map first (a full pair
+    with the confidence test; a part with the rigid registration), else of the weights adapted
+    by the rule or by a fixed number of steps."""
     t = m.settings.tta
     state.test_first = m.tta == "auto" and bool(m.settings.partial.rigid if state.partial
                                                  else t.confident is not None)
     ops_a, ops_b = state.a.ops, state.b.ops
-    if state.test_first:
-        with torch.no_grad():
-            state.F_a, state.F_b = state.model.features(ops_a), state.model.features(ops_b)
+    if state.test_first or m.tta == 0:
+        if state.trained_features is not None:  # computed by choose_model: the same forward pass
+            state.F_a, state.F_b = state.trained_features
+        else:
+            with torch.no_grad():
+                state.F_a, state.F_b = state.model.features(ops_a), state.model.features(ops_b)
+        if m.tta == 0:
+            state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="fixed")
     elif m.tta == "auto":
         state.model, (state.F_a, state.F_b), state.tta_info = adaptive_tta(state.model, ops_a, ops_b, t,
                                                                             partial_a=state.diag_a)
     else:
         state.model, (state.F_a, state.F_b) = test_time_adapt(state.model, ops_a, ops_b, m.tta, t.sample, t.lr,
                                                               partial_a=state.diag_a, scope=t.scope)
-        state.tta_info = dict(tta_steps=m.tta, tta_scope=t.scope if m.tta else None, tta_stop="fixed")
+        state.tta_info = dict(tta_steps=m.tta, tta_scope=t.scope, tta_stop="fixed")
     return state
 
 
