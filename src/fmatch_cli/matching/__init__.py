@@ -1,9 +1,12 @@
 """Matching one pair: the pipeline of stages (pipeline.py) and what they call.
 
     pipeline.py     PairState, the stage list, Matcher, MatchResult
+    model_choice.py the shipped model (and frames) whose unsupervised loss on the pair is lowest
     network_map.py  feature maps, ZoomOut refinement with features and coordinates, deformation
     partial.py      a partial A: detection, rigid placement, the anchored map of its largest piece
+    anchors.py      the anchored map: graph distances to anchors on a placed piece
     tta.py          test-time adaptation and its adaptive rule
+    coverage.py     the region of B a partial A covers
     batch.py        pairs files, shards, worker processes
 
 Conventions: p2p_ab (n_a,) gives for each vertex of A a vertex of B (what `fmatch match A B`
