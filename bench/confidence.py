@@ -29,6 +29,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "src"))
 from accuracy import dataset_pairs, git_commit, replace_section, run, subset  # noqa: E402
 from fmatch_cli.fmaps import confidence  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
+from fmatch_cli.settings import DEFAULTS  # noqa: E402
 
 GROUPS = (("faust", "faust"), ("smal", "faust"), ("smal", "smal"))  # (dataset, model)
 
@@ -60,7 +61,7 @@ def fit(rows, l2: float = 1e-2):
     from scipy.optimize import minimize
 
     X = np.array([confidence.features(r) for r in rows["residuals"]])
-    y = (np.array(rows["error"]) < confidence.GOOD_ERROR).astype(float)
+    y = (np.array(rows["error"]) < DEFAULTS.confidence.good_error).astype(float)
     mu, sd = X.mean(0), X.std(0) + 1e-12
     Z = (X - mu) / sd
 
@@ -121,7 +122,7 @@ def main():
                    confidence=r["confidence"], residuals=r["residuals"], spearman=r["spearman"], command=cmd,
                    cpu=r["cpu"], commit=git_commit(),
                    per_residual={n: spearman([x[n] if x[n] is not None else np.nan for x in r["residuals"]],
-                                             r["per_pair"]) for n in confidence.WEIGHTS})
+                                             r["per_pair"]) for n in confidence.NAMES})
         results[group] = row
         os.makedirs(os.path.dirname(out), exist_ok=True)
         with open(out + ".tmp", "w") as fh:
@@ -135,8 +136,8 @@ def main():
             rows["error"] += g["error"]
             rows["residuals"] += g["residuals"]
         b, w = fit(rows)
-        print("INTERCEPT =", round(b, 3))
-        print("WEIGHTS =", {n: round(float(x), 3) for n, x in zip(confidence.WEIGHTS, w)})
+        print("confidence.intercept =", round(b, 3))
+        print("confidence.weights =", {n: round(float(x), 3) for n, x in zip(confidence.NAMES, w)})
         conf = [confidence.score(r, b, w) for r in rows["residuals"]]
         print("Spearman on the validation pairs with these weights:", spearman(conf, rows["error"]))
         return
@@ -148,7 +149,7 @@ def markdown(results) -> str:
     lines = ["## Confidence", "",
              "Spearman rank correlation between `fmatch match`'s confidence and the pair's true mean geodesic",
              "error (negative: the lower the confidence, the worse the map), and how many pairs the warning",
-             f"(confidence below {confidence.LOW_CONFIDENCE}) flags among the good (error < {confidence.GOOD_ERROR}) and",
+             f"(confidence below {DEFAULTS.confidence.low}) flags among the good (error < {DEFAULTS.confidence.good_error}) and",
              "the bad maps. Each row is an evenly spaced subset of a test set's pairs (FAUST_r 190, SMAL_r",
              "136), matched by the network without TTA; the weights and threshold were fixed before, on",
              "validation pairs of training shapes (docs/confidence.md). The Accuracy table's Spearman column",
@@ -161,7 +162,7 @@ def markdown(results) -> str:
               "|---|---|---|---|---|---|---|---|"]
     for r in results.values():
         err, conf = np.array(r["error"]), np.array(r["confidence"])
-        good, warn = err < confidence.GOOD_ERROR, conf < confidence.LOW_CONFIDENCE
+        good, warn = err < DEFAULTS.confidence.good_error, conf < DEFAULTS.confidence.low
         frac = lambda sel: f"{int((warn & sel).sum())} / {int(sel.sum())}"
         sp = "-" if r["spearman"] is None else f"{r['spearman']:.2f}"
         lines.append(f"| {r['dataset']} | {r['model']} | {r['tta']} | {r['pairs']} | {err.mean():.2f} | {sp} | "
@@ -171,7 +172,7 @@ def markdown(results) -> str:
 
         err = np.concatenate([r["error"] for r in results.values()])
         conf = np.concatenate([r["confidence"] for r in results.values()])
-        good, warn = err < confidence.GOOD_ERROR, conf < confidence.LOW_CONFIDENCE
+        good, warn = err < DEFAULTS.confidence.good_error, conf < DEFAULTS.confidence.low
         frac = lambda sel: f"{int((warn & sel).sum())} / {int(sel.sum())}"
         lines.append(f"| all rows | | | {len(err)} | {err.mean():.2f} | {spearman(list(conf), list(err)):.2f} | "
                      f"{frac(good)} | {frac(~good)} |")
