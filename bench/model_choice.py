@@ -1,12 +1,18 @@
 """Automatic model choice: which shipped model `--model auto` picks, per data set.
 
-    python bench/model_choice.py [--data DIR] [--sets val,test] [--max-pairs N]
+    python bench/model_choice.py [--data DIR] [--sets val,test,other] [--max-pairs N]
 
 For each pair: every installed shipped model's unsupervised loss (model_choice.pair_losses,
 no TTA) and the model with the lowest. Validation pairs are made of training shapes (FAUST_r
 tr_reg_000-079, SMAL_r train.txt; 12 evenly spaced pairs each), which is where the rule was
 chosen; test pairs are every FAUST_r and SMAL_r test pair and every SHREC'16 partial shape
 with its full shape (humans: david, michael, victoria; the others are animals and a centaur).
+Other-source pairs (--sets other) are shapes no model was trained on in the form given:
+FAUST_r and SMAL_r training shapes decimated to half their faces (about 2.5k vertices),
+midpoint-subdivided once (about 20k), or turned and rescaled, each matched to another training
+shape of its kind; the SHREC'16 full people and animals (TOSCA) among themselves; the CC0
+MakeHuman body (3k and 13k). Each row says whether the kind was routed right (people to faust,
+animals to smal).
 Results go to bench/results/model_choice.json; a table is printed.
 """
 from __future__ import annotations
@@ -16,6 +22,7 @@ import collections
 import json
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -39,6 +46,57 @@ def validation_pairs(data, n=12):
     for name, shapes in (("FAUST_r validation (training shapes)", faust), ("SMAL_r validation (training shapes)", smal)):
         pairs = [(shapes[i], shapes[j]) for i in range(len(shapes)) for j in range(i + 1, len(shapes))]
         out[name] = subset(pairs, n)
+    return out
+
+
+def remade(path, how, folder, seed):
+    """The mesh at path remade as `how` (decimate, subdivide, turn) into folder; its path."""
+    import igl
+    import trimesh
+
+    from fmatch_cli.geometry.rigid import random_rotation
+    from fmatch_cli.io.mesh import load_mesh
+
+    m = load_mesh(path)
+    v, f = m.vertices, m.faces
+    if how == "decimate":
+        v, f = igl.decimate(np.asfortranarray(v), np.asfortranarray(f.astype(np.int32)), len(f) // 2)[:2]
+    elif how == "subdivide":
+        v, f = trimesh.remesh.subdivide(v, f)
+    elif how == "turn":
+        v = 37.0 * v @ random_rotation(np.random.default_rng(seed)).T + [5.0, -2.0, 1.0]
+    out = os.path.join(folder, f"{os.path.splitext(os.path.basename(path))[0]}_{how}.obj")
+    trimesh.Trimesh(v, f, process=False).export(out)
+    return out
+
+
+def routed(chosen: str, kind: str) -> str:
+    """'right', 'right, as a part' (the kind's partial-shape model: A was taken as a part of B) or
+    'wrong (MODEL)' for the model chosen for a pair of `kind` (human: faust, animal: smal)."""
+    right = "faust" if kind == "human" else "smal"
+    return "right" if chosen == right else "right, as a part" if chosen == right + "_partial" else f"wrong ({chosen})"
+
+
+def other_pairs(data, folder, per_kind=8):
+    """{label: [(A, B, kind)]}: other-source pairs (module docstring); kind 'human' or 'animal'."""
+    faust = [os.path.join(data, "FAUST_r", "off", f"tr_reg_{i:03d}.off") for i in range(80)]
+    with open(os.path.join(data, "SMAL_r", "train.txt")) as fh:
+        smal = [os.path.join(data, "SMAL_r", "off", ln.strip() + ".off") for ln in fh if ln.strip()]
+    out = {}
+    for kind, shapes in (("human", faust), ("animal", smal)):
+        picks = [shapes[i] for i in np.linspace(0, len(shapes) - 1, per_kind).astype(int)]
+        for n, how in enumerate(("decimate", "subdivide", "turn")):
+            pairs = [(remade(a, how, folder, seed=k), picks[(k + 1) % len(picks)], kind)
+                     for k, a in enumerate(picks)]
+            out[f"{kind}s of training shapes, {'turned' if how == 'turn' else how + 'd'}"] = pairs
+    null = os.path.join(data, "SHREC16", "null")
+    for kind, names in (("human", ("david", "michael", "victoria")), ("animal", ("cat", "dog", "horse", "wolf"))):
+        files = [os.path.join(null, n + ".off") for n in names]
+        out[f"SHREC'16 full {kind}s"] = [(a, b, kind) for i, a in enumerate(files) for b in files[i + 1:]]
+    cc0 = os.path.join(HERE, "..", "examples", "meshes")
+    out["CC0 MakeHuman body"] = [
+        (os.path.join(cc0, "human_rest_3k.obj"), os.path.join(cc0, "human_run01_3k.obj"), "human"),
+        (os.path.join(cc0, "full", "human_rest.obj"), os.path.join(cc0, "full", "human_run01.obj"), "human")]
     return out
 
 
@@ -85,15 +143,23 @@ def main():
         groups.update(validation_pairs(args.data))
     if "test" in args.sets:
         groups.update(test_pairs(args.data, args.max_pairs))
+    kinds = {}
+    if "other" in args.sets:
+        work = tempfile.mkdtemp(prefix="fmatch-model-choice-")
+        for label, pairs in other_pairs(args.data, work).items():
+            groups[label] = [(a, b) for a, b, _ in pairs]
+            kinds[label] = pairs[0][2]
     res_path = os.path.join(HERE, "results", "model_choice.json")
     results = json.load(open(res_path)) if os.path.exists(res_path) else {}
     cmd = "python bench/model_choice.py " + " ".join(sys.argv[1:])
     for label, pairs in groups.items():
         rows = choices(matcher, pairs, label)
         count = collections.Counter(r["chosen"] for r in rows)
-        if label.startswith("SHREC"):  # per class kind: humans should get faust
+        if label.startswith("SHREC") and label not in kinds:  # per class kind: humans should get faust
             count = collections.Counter(
                 ("human " if any(h in r["a"] for h in HUMANS) else "other ") + r["chosen"] for r in rows)
+        if label in kinds:  # routed right: people to faust, animals to smal (or their partial-shape models)
+            count = collections.Counter(routed(r["chosen"], kinds[label]) for r in rows)
         results[label] = dict(pairs=len(rows), chosen=dict(count), median_seconds=float(np.median(
             [r["seconds"] for r in rows])), command=cmd, cpu=cpu_name(), commit=git_commit(), per_pair=rows)
     os.makedirs(os.path.dirname(res_path), exist_ok=True)
