@@ -245,6 +245,7 @@ def test_print_config_shows_the_effective_settings(tmp_path):
     (("--set", "partial.rigid=false", "--set", "partial.anchored=true"), "partial.anchored"),
     (("--set", "refine.both_ways=false", "--set", "refine.transport=true"), "refine.transport"),
     (("--model", "faust", "--set", "pose.coord_weight=2"), "pose.coord_weight"),  # a WKS model
+    (("--full", "--set", "partial.min_boundary=0.2"), "partial.min_boundary"),  # detection decided by hand
 ])
 def test_settings_that_cannot_take_effect_are_usage_errors(args, words, tmp_path):
     code, _, err = run_cli("match", "a.off", "b.off", "-o", str(tmp_path / "m.txt"), *args)  # before any reading

@@ -111,6 +111,16 @@ class TestMatchMechanics(unittest.TestCase):
         self.assertTrue(looks_partial(open_a, ratio))
         self.assertFalse(looks_partial(open_a, 0.95))
         self.assertFalse(looks_partial(closed, 0.5))  # closed: another scale, not a part
+        # a scan's small holes (the 1-rings of 3 vertices) leave it whole: another scale, not a part
+        ring = np.isin(closed.faces, [0, 200, 400]).any(1)
+        holed = os.path.join(self.tmp.name, "holed.obj")
+        trimesh.Trimesh(closed.vertices, closed.faces[~ring]).export(holed)
+        small = load_mesh(holed)
+        self.assertTrue(small.open_surface)
+        self.assertLess(small.longest_boundary, 0.35)
+        self.assertGreater(open_a.longest_boundary, 0.35)
+        self.assertFalse(looks_partial(small, 0.5))
+        self.assertTrue(looks_partial(small, 0.5, min_boundary=0.0))  # any boundary, as partial.min_boundary=0
         res = Matcher(self.model, tta=0, cache_dir=self.cache).match(path, self.files[0])
         self.assertTrue(res.info["partial"])
         # the region of B it covers: found for a partial A, written with --coverage

@@ -185,3 +185,19 @@ def test_gltf_through_trimesh_keeps_vertex_order(tmp_path, sphere, ext):
     np.testing.assert_allclose(m.vertices, v2[:-1], atol=1e-6)  # float32 buffers
     np.testing.assert_array_equal(m.faces, inv[f])
     assert any("1 unreferenced" in w for w in m.warnings)
+
+
+def test_boundary_loops_and_the_longest_relative_to_the_area():
+    """A unit square's boundary is one loop of length 4 (area 1: longest_boundary 4); a closed
+    sphere has none; two holes are two loops."""
+    from conftest import grid, icosphere
+    from fmatch_cli.io.mesh import boundary_loops, unique_edges, validate
+
+    v, f = grid(5, 5)
+    loops = boundary_loops(v, *unique_edges(f, len(v)))
+    assert np.allclose(loops, [4.0]) and np.isclose(validate("square", v, f).longest_boundary, 4.0)
+    v, f = icosphere(2)
+    assert validate("sphere", v, f).longest_boundary == 0.0
+    holes = f[~np.isin(f, [0, 100]).any(1)]
+    assert len(boundary_loops(v, *unique_edges(holes, len(v)))) == 2
+

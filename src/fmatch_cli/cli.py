@@ -379,7 +379,8 @@ def match_settings(config, assignments, flags: dict):
                    "where it is not placed on B; docs/tta.md); N: exactly N steps (0: none).")
 @click.option("--partial/--full", "partial", default=None,
               help=f"A is a partial shape of B, or not, for every pair [default: detected per pair: an open A "
-                   f"with less than {DEFAULTS.partial.area_ratio:.0%} of B's area].")
+                   f"(a boundary loop at least {DEFAULTS.partial.min_boundary} times the square root of its "
+                   f"area) with less than {DEFAULTS.partial.area_ratio:.0%} of B's area].")
 @click.option("--write-ba", "both", is_flag=True,
               help="Also write the map B -> A: next to OUT with the suffix _ba (batch: <B>__<A> in OUT_DIR).")
 @click.option("--fmap", type=click.Path(dir_okay=False),
@@ -441,6 +442,9 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
             raise click.UsageError(f"{', '.join(network_only)}: not used by --method zoomout (no network)")
     for problem in usage_conflicts(settings, keys, method, tta):
         raise click.UsageError(problem)
+    detection = sorted(keys & {"partial.area_ratio", "partial.min_boundary"})
+    if partial is not None and detection:
+        raise click.UsageError(f"{', '.join(detection)}: settings of the detection, which --partial/--full decide")
     batch_only = [o for o in ("--data", "--out-dir", "--format", "--jobs", "--shard") if o in given]
     if not pairs and batch_only:
         raise click.UsageError(f"{', '.join(batch_only)}: batch options, used only with --pairs")

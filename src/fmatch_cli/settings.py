@@ -15,6 +15,9 @@ these tags (docs/defaults.md and experiments/ have the tables):
     [conf-val]    the confidence model's fit (bench/confidence.py --split val; docs/confidence.md)
     [zoomout-val] bench/val_pairs/faust_zoomout.txt and faust_zoomout_check.txt: 10 and 60 FAUST_r
                   training pairs (docs/axiomatic.md)
+    [boundary-val] 288 cut and holed parts of 20 FAUST_r and 16 SMAL_r training shapes (their longest
+                  boundary loop 0.50 sqrt(area) or more) and the same shapes with 1-6 small holes
+                  (0.22 at most) (docs/partial.md)
     [cost]        a bound on time or memory, not an accuracy choice
 
 The CLI reads its defaults from here, `--set section.key=VALUE` and `--config FILE.toml`
@@ -88,6 +91,7 @@ class PartialSettings:
     """A partial A (docs/partial.md): detection, rigid placement on B, the anchored map."""
 
     area_ratio: float = 0.9        # an open A under this share of B's area is partial; [refine-val] cuts
+    min_boundary: float = 0.35     # open: its longest boundary loop at least this times sqrt(area); [boundary-val]
     rigid: bool = True             # register A rigidly onto B; [parts-val]
     rigid_residual: float = 1.3    # the fit is trusted below this residual (B's vertex spacings); [parts-val]
     rigid_weight: float = 256.0    # then the placed coordinates' weight in the searches; [parts-val]

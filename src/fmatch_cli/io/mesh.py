@@ -48,6 +48,8 @@ class Mesh:
     to_cleaned: (n_original,) int64, cleaned vertex standing for each original
         vertex (itself where kept, else the nearest kept vertex).
     open_surface: some edge has only one face (a boundary: a cut, a hole, a partial scan).
+    longest_boundary: the length of the longest boundary loop over sqrt(the surface's area): 0
+        for a closed surface, small for a scan's small holes, large for a cut (boundary_loops).
     """
 
     vertices: np.ndarray
@@ -59,6 +61,7 @@ class Mesh:
     non_manifold: bool = False
     open_surface: bool = False
     n_components: int = 1
+    longest_boundary: float = 0.0
 
     @property
     def n_vertices(self) -> int:
@@ -601,6 +604,17 @@ def components(n, edges):
     return connected_components(g, directed=False)
 
 
+def boundary_loops(verts, edges, counts) -> np.ndarray:
+    """(loops,) the lengths of the boundary's connected pieces (its loops): the edges (E, 2) used
+    by one face (counts == 1) of unique_edges, joined where they share a vertex."""
+    b = edges[counts == 1]
+    if not len(b):
+        return np.zeros(0)
+    length = np.linalg.norm(verts[b[:, 0]] - verts[b[:, 1]], axis=1)
+    _, labels = components(len(verts), b)
+    return np.bincount(labels[b[:, 0]], weights=length)[np.unique(labels[b[:, 0]])]
+
+
 def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
     """Check and repair raw arrays; raise InputError with a one-line message."""
     warnings = []
@@ -683,10 +697,12 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
         if sv[1] <= 1e-9 * sv[0]:
             _fail(path, "point cloud is degenerate (all points on a line)")
     non_manifold = open_surface = False
-    ncomp = 1
+    ncomp, longest = 1, 0.0
     if not point_cloud:
         edges, counts = unique_edges(f, len(v))
         open_surface = bool((counts == 1).any())
+        if open_surface:
+            longest = float(boundary_loops(v, edges, counts).max() / np.sqrt(max(face_areas(v, f).sum(), 1e-300)))
         if (counts > 2).any():
             non_manifold = True
             warnings.append(f"{int((counts > 2).sum())} non-manifold edges: using the robust Laplacian")
@@ -697,7 +713,8 @@ def validate(path, verts, faces, min_vertices: int = 3) -> Mesh:
                             f"{', '.join(map(str, sizes[:5]))}{', ...' if ncomp > 5 else ''}); "
                             "each piece is matched through the shared spectrum")
     return Mesh(vertices=v, faces=f, kept=kept, to_cleaned=to_cleaned, path=str(path),
-                warnings=warnings, non_manifold=non_manifold, open_surface=open_surface, n_components=int(ncomp))
+                warnings=warnings, non_manifold=non_manifold, open_surface=open_surface, n_components=int(ncomp),
+                longest_boundary=longest)
 
 
 _READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply, ".stl": read_stl, ".glb": read_gltf,

@@ -20,10 +20,13 @@ from .anchors import anchored_map, distortion_of, placed_piece, spread_map
 from .network_map import network_p2p
 
 
-def looks_partial(mesh_a, area_ratio: float, threshold: float = DEFAULTS.partial.area_ratio) -> bool:
+def looks_partial(mesh_a, area_ratio: float, threshold: float = DEFAULTS.partial.area_ratio,
+                  min_boundary: float = DEFAULTS.partial.min_boundary) -> bool:
     """Whether A looks like a part of B: less than `threshold` of B's area and, for a mesh, an
-    open surface (a closed A with less area is the same kind of shape at another scale)."""
-    return area_ratio < threshold and (mesh_a.is_point_cloud or mesh_a.open_surface)
+    open surface whose longest boundary loop is at least min_boundary times the square root of
+    its area (Mesh.longest_boundary). A closed A with less area is the same kind of shape at
+    another scale, and so is one with only a scan's small holes."""
+    return area_ratio < threshold and (mesh_a.is_point_cloud or mesh_a.longest_boundary >= min_boundary)
 
 
 def mesh_area(mesh, scale: float | None = None) -> float:

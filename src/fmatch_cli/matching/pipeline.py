@@ -187,9 +187,11 @@ def detect_partial(state: PairState, m: Matcher) -> PairState:
     """A's area against B's, and whether A is taken as a part of B (looks_partial)."""
     state.area_ratio = float(state.a.area / max(state.b.area, 1e-30))
     if state.partial is None:
-        state.partial = looks_partial(state.a.mesh, state.area_ratio, m.settings.partial.area_ratio)
+        state.partial = looks_partial(state.a.mesh, state.area_ratio, m.settings.partial.area_ratio,
+                                      m.settings.partial.min_boundary)
     state.info.update(vertices_a=state.a.mesh.n_original, vertices_b=state.b.mesh.n_original, method=m.method,
-                      partial=bool(state.partial))
+                      partial=bool(state.partial), area_ratio=round(state.area_ratio, 4),
+                      boundary_a=round(state.a.mesh.longest_boundary, 4))
     return state
 
 
