@@ -1,5 +1,7 @@
 """The Python API (fmatch_cli.match, Matcher, Settings, load_model) on paths, trimesh meshes,
 (vertices, faces) arrays and point clouds; the CLI runs the same pipeline."""
+import os
+
 import numpy as np
 import pytest
 import trimesh
@@ -71,3 +73,22 @@ def test_bad_inputs_are_input_errors(tiny):
 def test_load_model_returns_a_model_and_its_config():
     model, cfg = fmatch_cli.load_model("faust")
     assert int(cfg["k"]) > 0 and hasattr(model, "features")
+
+
+def test_a_shape_wound_inward_gets_the_same_map():
+    """Faces in the other order (normals into the body) would mirror the network's gradient
+    features, and the map would come out left/right flipped at full confidence; the shape is
+    wound outward first (geometry.orientation), with a warning."""
+    import warnings
+
+    from conftest import EXAMPLES
+
+    a, b = os.path.join(EXAMPLES, "human_rest_3k.obj"), os.path.join(EXAMPLES, "human_run01_3k.obj")
+    matcher = fmatch_cli.Matcher("faust", tta=0, device="cpu")
+    ma = load_mesh(a)
+    res = matcher.match(a, b)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        turned = matcher.match((ma.vertices, ma.faces[:, ::-1]), b)
+    assert any("wound inward" in str(w.message) for w in caught)
+    assert np.mean(turned.p2p_ab == res.p2p_ab) > 0.95

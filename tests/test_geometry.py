@@ -40,3 +40,20 @@ def test_farthest_points_spread_over_the_shape():
     assert d.min() > 0.8                             # 12 points on a unit sphere: none close together
     np.testing.assert_array_equal(idx, farthest_points(v, 12, seed=0))
     assert len(farthest_points(v, 10 ** 6)) == len(v)
+
+
+def test_enclosed_volume_tells_the_winding_and_outward_turns_an_inward_shape():
+    from fmatch_cli.geometry.orientation import enclosed_volume, outward
+    from fmatch_cli.io.mesh import validate
+
+    v, f = icosphere(3)
+    assert np.isclose(enclosed_volume(v, f), (4 / 3 * np.pi) / (4 * np.pi) ** 1.5, rtol=0.02)  # 0.094
+    assert np.isclose(enclosed_volume(v, f[:, ::-1]), -enclosed_volume(v, f))
+    gv, gf = grid(6, 6)
+    assert abs(enclosed_volume(gv, gf)) < 1e-12                     # a flat patch: no side to tell
+    inward = validate("inward", v, f[:, ::-1])
+    fixed = outward(inward)
+    np.testing.assert_array_equal(fixed.faces, f)
+    assert fixed.warnings and "wound inward" in fixed.warnings[-1]
+    for kept in (validate("outward", v, f), validate("flat", gv, gf), validate("flat, turned", gv, gf[:, ::-1])):
+        assert outward(kept) is kept

@@ -9,7 +9,9 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from ..errors import FmatchError, InputError
+from ..geometry.orientation import outward
 from ..io.mesh import Mesh, load_mesh, validate
+from ..settings import DEFAULTS
 from .basis import SpectralShape
 from .cache import SpectralCache
 
@@ -39,15 +41,16 @@ def read_input(source, name: str | None = None) -> Mesh:
     return validate(label, verts, faces)
 
 
-def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | None = None
-               ) -> tuple[Mesh, SpectralShape, bool]:
-    """Read, validate and preprocess one shape (read_input: a path or an in-memory mesh);
-    returns (mesh, spectral, cache_hit).
+def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | None = None,
+               inward: float = DEFAULTS.partial.inward_volume) -> tuple[Mesh, SpectralShape, bool]:
+    """Read, validate and preprocess one shape (read_input: a path or an in-memory mesh), its
+    faces wound outward (geometry.orientation.outward, below -inward); returns (mesh, spectral,
+    cache_hit).
 
     The mesh's repair warnings are issued with `warnings.warn` (prefixed by the path).
     InputError when the input is bad or has no more than k usable vertices.
     """
-    mesh = read_input(source, name)
+    mesh = outward(read_input(source, name), inward)
     path = mesh.path
     if mesh.n_vertices <= k:
         raise InputError(f"{path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
