@@ -57,3 +57,7 @@ def test_enclosed_volume_tells_the_winding_and_outward_turns_an_inward_shape():
     assert fixed.warnings and "wound inward" in fixed.warnings[-1]
     for kept in (validate("outward", v, f), validate("flat", gv, gf), validate("flat, turned", gv, gf[:, ::-1])):
         assert outward(kept) is kept
+    # an open part has no inside to tell: half the sphere wound inward is left as it is
+    half = f[v[f].mean(1)[:, 2] < 0]
+    part = validate("half", v, half[:, ::-1])
+    assert enclosed_volume(part.vertices, part.faces) < -0.002 and outward(part) is part

@@ -18,8 +18,7 @@ these tags (docs/defaults.md and experiments/ have the tables):
     [boundary-val] 288 cut and holed parts of 20 FAUST_r and 16 SMAL_r training shapes (their longest
                   boundary loop 0.50 sqrt(area) or more) and the same shapes with 1-6 small holes
                   (0.22 at most) (docs/partial.md)
-    [wind-val]    FAUST_r and SMAL_r training shapes (0.027 or more) and 288 of their parts (0.016 or
-                  more) are all wound outward
+    [wind-val]    FAUST_r and SMAL_r training shapes are all wound outward (0.027 or more)
                   (geometry/orientation.py; docs/input.md)
     [cost]        a bound on time or memory, not an accuracy choice
 
@@ -95,7 +94,7 @@ class PartialSettings:
 
     area_ratio: float = 0.9        # an open A under this share of B's area is partial; [refine-val] cuts
     min_boundary: float = 0.35     # open: its longest boundary loop at least this times sqrt(area); [boundary-val]
-    inward_volume: float = 0.002   # faces reversed where the enclosed volume / area^1.5 is below minus this; [wind-val]
+    inward_volume: float = 0.002   # a whole shape's faces reversed where volume / area^1.5 is below minus this; [wind-val]
     rigid: bool = True             # register A rigidly onto B; [parts-val]
     rigid_residual: float = 1.3    # the fit is trusted below this residual (B's vertex spacings); [parts-val]
     rigid_weight: float = 256.0    # then the placed coordinates' weight in the searches; [parts-val]

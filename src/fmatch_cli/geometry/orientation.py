@@ -2,8 +2,10 @@
 
 The network's gradient features and the confidence's orientation residual read the faces'
 winding: a shape wound inward looks to them like its mirror image, so its map would come out
-left/right flipped and still look consistent. Shapes are therefore wound outward before the
-spectral stage (spectral/preprocess.py).
+left/right flipped and still look consistent. Whole shapes are therefore wound outward before
+the spectral stage (spectral/preprocess.py). An open surface with a long boundary (a part, a
+sheet) has no inside to tell: a folded plate encloses as much "volume" about its centroid as a
+body, either way round, so it is left as it is.
 """
 from __future__ import annotations
 
@@ -29,13 +31,16 @@ def enclosed_volume(verts, faces) -> float:
     return float(((centre - origin) * n).sum() / 6.0 / total ** 1.5)
 
 
-def outward(mesh, inward: float = DEFAULTS.partial.inward_volume):
-    """The mesh with its faces wound outward: reversed where enclosed_volume is below -inward
-    (clearly inward; a flat or ambiguous patch is left as it is), with a warning. A point cloud,
-    or a mesh already outward, is returned as it is."""
+def outward(mesh, inward: float = DEFAULTS.partial.inward_volume,
+            min_boundary: float = DEFAULTS.partial.min_boundary):
+    """The mesh with its faces wound outward: reversed where it is whole (closed, or its longest
+    boundary loop under min_boundary: a scan's small holes, io.mesh.Mesh.longest_boundary) and
+    enclosed_volume is below -inward, with a warning. A point cloud, an open part, or a mesh
+    already outward is returned as it is."""
     import dataclasses
 
-    if mesh.is_point_cloud or enclosed_volume(mesh.vertices, mesh.faces) >= -inward:
+    if mesh.is_point_cloud or mesh.longest_boundary >= min_boundary or \
+            enclosed_volume(mesh.vertices, mesh.faces) >= -inward:
         return mesh
     return dataclasses.replace(mesh, faces=np.ascontiguousarray(mesh.faces[:, ::-1]),
                                warnings=mesh.warnings + ["its faces are wound inward (normals into the shape): "

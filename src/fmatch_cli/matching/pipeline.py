@@ -176,7 +176,8 @@ def result(state: PairState) -> MatchResult:
 def load(state: PairState, m: Matcher) -> PairState:
     """Read, validate and preprocess both inputs (cached spectral stage)."""
     def shape(source):
-        mesh, spectral, _ = load_shape(source, m.k, m.cache_dir, inward=m.settings.partial.inward_volume)
+        p = m.settings.partial
+        mesh, spectral, _ = load_shape(source, m.k, m.cache_dir, inward=p.inward_volume, min_boundary=p.min_boundary)
         return Shape(mesh, spectral, ShapeOps.from_shape(spectral, m.device), mesh_area(mesh, spectral.scale))
 
     state.a, state.b = shape(state.source_a), shape(state.source_b)

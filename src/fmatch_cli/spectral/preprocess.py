@@ -42,15 +42,15 @@ def read_input(source, name: str | None = None) -> Mesh:
 
 
 def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | None = None,
-               inward: float = DEFAULTS.partial.inward_volume) -> tuple[Mesh, SpectralShape, bool]:
-    """Read, validate and preprocess one shape (read_input: a path or an in-memory mesh), its
-    faces wound outward (geometry.orientation.outward, below -inward); returns (mesh, spectral,
-    cache_hit).
+               inward: float = DEFAULTS.partial.inward_volume, min_boundary: float = DEFAULTS.partial.min_boundary
+               ) -> tuple[Mesh, SpectralShape, bool]:
+    """Read, validate and preprocess one shape (read_input: a path or an in-memory mesh), a
+    whole one wound outward (geometry.orientation.outward); returns (mesh, spectral, cache_hit).
 
     The mesh's repair warnings are issued with `warnings.warn` (prefixed by the path).
     InputError when the input is bad or has no more than k usable vertices.
     """
-    mesh = outward(read_input(source, name), inward)
+    mesh = outward(read_input(source, name), inward, min_boundary)
     path = mesh.path
     if mesh.n_vertices <= k:
         raise InputError(f"{path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
