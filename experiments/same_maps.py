@@ -1,9 +1,9 @@
 """Does a change of the code change the maps? Match a fixed set of benchmark pairs through the
 command line with two source trees and compare the maps and `--json` entries.
 
-    git worktree add /tmp/before COMMIT     # or any copy of the old src/
-    python experiments/same_maps.py --src /tmp/before/src --out /tmp/maps_before
-    python experiments/same_maps.py --src src --out /tmp/maps_after --compare /tmp/maps_before
+    git worktree add OLD COMMIT             # or any copy of the old src/
+    python experiments/same_maps.py --src OLD/src --out BEFORE
+    python experiments/same_maps.py --src src --out AFTER --compare BEFORE
 
 Pairs (indices of bench/accuracy.py's dataset_pairs): FAUST_r 0 6 16 24, SMAL_r 0 7 10 100
 (7: a doubtful map that adapts), SHREC'16 cuts 0 8 10 15 and holes 0 1 5 11 (8, 1: parts that

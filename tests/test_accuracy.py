@@ -6,7 +6,7 @@ must stay within `documented * 1.10 + 0.2` of the documented figure, so a change
 stage of the matcher (model choice, refinement, deformation, partial placement, anchored map,
 adaptation) fails here. Only the command line is used, in subprocesses (the Python internals
 move): one `fmatch match --pairs` batch per method (`--jobs 2`, a spectral cache that starts
-empty each session), then `fmatch eval A B CORR --gt-a ... [--gt-b ...] --json` per pair.
+empty for each test run), then `fmatch eval A B CORR --gt-a ... [--gt-b ...] --json` per pair.
 A few minutes on 2 cores: every test is marked `data` and `slow` (`pytest -m "not slow"` skips them).
 """
 from __future__ import annotations
@@ -127,7 +127,7 @@ def batch_errors(data, method, out_dir, cache):
 
 @pytest.fixture(scope="module")
 def spectral_cache(tmp_path_factory):
-    """A cache folder that starts empty in each session (the results must not need a warm one)."""
+    """A cache folder that starts empty in each test run (the results must not need a warm one)."""
     return str(tmp_path_factory.mktemp("spectral-cache"))
 
 

@@ -406,8 +406,7 @@ def match_settings(config, assignments, flags: dict):
 @_hidden_setting_options
 @common_options()
 def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, view_page, as_json, pairs, data,
-          out_dir, fmt, jobs, shard, config, assignments, print_config, tta_scope, refine, feature_weight,
-          coord_weight, deform, rigid, anchored, one_way, nearest, both_old, cache_dir, device, quiet):
+          out_dir, fmt, jobs, shard, config, assignments, print_config, both_old, cache_dir, device, quiet, **expert):
     """Match mesh A to mesh B: write, for every vertex of A, its vertex on B."""
     import json
     import os
@@ -428,10 +427,8 @@ def match(meshes, out, model, method, tta, partial, both, fmap, coverage_out, vi
         _deprecated("--both", "--write-ba")
         both = True
     given = _given_options(click.get_current_context())
-    flags = {opt: value for opt, value in (("--tta-scope", tta_scope), ("--refine", refine),
-                                           ("--feature-weight", feature_weight), ("--coord-weight", coord_weight),
-                                           ("--deform", deform), ("--rigid", rigid), ("--anchored", anchored),
-                                           ("--one-way", one_way), ("--nearest", nearest)) if value is not None}
+    # the hidden expert flags given (_hidden_setting_options): their parameter names are the options'
+    flags = {"--" + name.replace("_", "-"): value for name, value in expert.items() if value is not None}
     settings, keys = match_settings(config, assignments, flags)
     if print_config:
         click.echo(settings.to_toml(comments=True), nl=False)

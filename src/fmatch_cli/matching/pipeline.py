@@ -88,7 +88,7 @@ class PairState:
     model_name: str | None = None
     model: object = None            # the model the features come from (adapted or not)
     diag_a: object = None           # a partial A's diagonal loss target (k,)
-    map_opts: dict = field(default_factory=dict)   # network_p2p's options
+    map_opts: dict = field(default_factory=dict)   # network_p2p's options (REPORTED_OPTIONS go into info)
     test_first: bool = False        # the TTA rule reads the trained weights' map before adapting
     trained_features: tuple | None = None  # (F_a, F_b) of the trained weights, from choose_model
     F_a: object = None
@@ -222,8 +222,10 @@ def map_options(state: PairState, m: Matcher) -> dict:
     """network_p2p's options: one way for a partial A (no orthogonal map to average with) and
     for shapes over refine.max_targets (there both directions' subset searches would double the
     map's time); canonical-pose coordinates in the searches for a coordinate-input model, and
-    the deformation refinement for its full pairs."""
+    the deformation refinement for its full pairs; the searches' settings (refine.*)."""
     r, pose = m.settings.refine, m.settings.pose
+    search = dict(step=r.step, axes=r.feature_axes, max_targets=r.max_targets, transport_eps=r.transport_eps,
+                  transport_iters=r.transport_iters)
     large = searches_subset(state.a.ops.n, state.a.mesh.faces, r.max_targets) or \
         searches_subset(state.b.ops.n, state.b.mesh.faces, r.max_targets)
     bijective = r.both_ways and not state.partial and not large
@@ -232,7 +234,7 @@ def map_options(state: PairState, m: Matcher) -> dict:
     return dict(refine=r.start, feature_weight=r.feature_weight, bijective=bijective,
                 sinkhorn=r.transport and bijective,  # the plan ends the both-ways refinement only
                 coord_weight=coord, coord_shift=bool(state.partial),
-                deform=[list(st) for st in pose.deform_stages] if deform else [])
+                deform=[list(st) for st in pose.deform_stages] if deform else [], **search)
 
 
 REPORTED_OPTIONS = ("refine", "feature_weight", "bijective", "sinkhorn", "coord_weight", "coord_shift", "deform")
@@ -265,18 +267,12 @@ def features(state: PairState, m: Matcher) -> PairState:
     return state
 
 
-def _search_options(m: Matcher) -> dict:
-    r = m.settings.refine
-    return dict(step=r.step, axes=r.feature_axes, max_targets=r.max_targets, transport_eps=r.transport_eps,
-                transport_iters=r.transport_iters)
-
-
 def network_map(state: PairState, m: Matcher) -> PairState:
     """p2p_ab, C_ba (and p2p_ba when refined both ways) from the features (network_p2p)."""
     with torch.no_grad():
         state.p2p_ab, state.C_ba, state.p2p_ba = network_p2p(
             state.F_a, state.F_b, state.a.ops, state.b.ops, state.b.mesh.faces, faces_a=state.a.mesh.faces,
-            **state.map_opts, **_search_options(m))
+            **state.map_opts)
     return state
 
 
@@ -287,7 +283,7 @@ def place_part(state: PairState, m: Matcher) -> PairState:
         with torch.no_grad():
             state.p2p_ab, state.C_ba = rigid_rematch(
                 state.F_a, state.F_b, state.a.ops, state.b.ops, state.a.spectral, state.b.spectral, state.a.mesh,
-                state.b.mesh, state.p2p_ab, state.C_ba, dict(state.map_opts, **_search_options(m)), state.info,
+                state.b.mesh, state.p2p_ab, state.C_ba, state.map_opts, state.info,
                 m.settings.partial)
     return state
 
@@ -297,7 +293,7 @@ def reverse_map(state: PairState, m: Matcher) -> PairState:
     if state.both and state.p2p_ba is None:
         with torch.no_grad():
             state.p2p_ba = network_p2p(state.F_b, state.F_a, state.b.ops, state.a.ops, state.a.mesh.faces,
-                                       **state.map_opts, **_search_options(m))[0]
+                                       **state.map_opts)[0]
     return state
 
 
