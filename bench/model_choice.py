@@ -2,14 +2,16 @@
 
     python bench/model_choice.py [--data DIR] [--sets val,test,other] [--max-pairs N]
 
-For each pair: every installed shipped model's unsupervised loss (model_choice.pair_losses,
-no TTA) and the model with the lowest. Validation pairs are made of training shapes (FAUST_r
+For each pair the pipeline's own choose_model stage: for two whole shapes the models' spectral
+distances (model_choice.spectral_distances), for a partial A the partial-shape models'
+unsupervised losses (no TTA), and the model chosen. Validation pairs are made of training shapes (FAUST_r
 tr_reg_000-079, SMAL_r train.txt; 12 evenly spaced pairs each), which is where the rule was
 chosen; test pairs are every FAUST_r and SMAL_r test pair and every SHREC'16 partial shape
 with its full shape (humans: david, michael, victoria; the others are animals and a centaur).
 Other-source pairs (--sets other) are shapes no model was trained on in the form given:
 FAUST_r and SMAL_r training shapes decimated to half their faces (about 2.5k vertices),
-midpoint-subdivided once (about 20k), or turned and rescaled, each matched to another training
+midpoint-subdivided once (about 20k), stretched 4x along x and decimated to half its faces
+(anisotropic triangles), or turned and rescaled, each matched to another training
 shape of its kind; the SHREC'16 full people and animals (TOSCA) among themselves; the CC0
 MakeHuman body (3k and 13k). Each row says whether the kind was routed right (people to faust,
 animals to smal).
@@ -63,6 +65,10 @@ def remade(path, how, folder, seed):
         v, f = igl.decimate(np.asfortranarray(v), np.asfortranarray(f.astype(np.int32)), len(f) // 2)[:2]
     elif how == "subdivide":
         v, f = trimesh.remesh.subdivide(v, f)
+    elif how == "anisotropic":  # stretched 4x along x, decimated to half its faces, stretched back
+        s = np.array([4.0, 1.0, 1.0])
+        v, f = igl.decimate(np.asfortranarray(v * s), np.asfortranarray(f.astype(np.int32)), len(f) // 2)[:2]
+        v = v / s
     elif how == "turn":
         v = 37.0 * v @ random_rotation(np.random.default_rng(seed)).T + [5.0, -2.0, 1.0]
     out = os.path.join(folder, f"{os.path.splitext(os.path.basename(path))[0]}_{how}.obj")
@@ -85,10 +91,11 @@ def other_pairs(data, folder, per_kind=8):
     out = {}
     for kind, shapes in (("human", faust), ("animal", smal)):
         picks = [shapes[i] for i in np.linspace(0, len(shapes) - 1, per_kind).astype(int)]
-        for n, how in enumerate(("decimate", "subdivide", "turn")):
+        for n, how in enumerate(("decimate", "subdivide", "anisotropic", "turn")):
             pairs = [(remade(a, how, folder, seed=k), picks[(k + 1) % len(picks)], kind)
                      for k, a in enumerate(picks)]
-            out[f"{kind}s of training shapes, {'turned' if how == 'turn' else how + 'd'}"] = pairs
+            said = {"turn": "turned", "anisotropic": "anisotropically remeshed"}.get(how, how + "d")
+            out[f"{kind}s of training shapes, {said}"] = pairs
     null = os.path.join(data, "SHREC16", "null")
     for kind, names in (("human", ("david", "michael", "victoria")), ("animal", ("cat", "dog", "horse", "wolf"))):
         files = [os.path.join(null, n + ".off") for n in names]
@@ -117,10 +124,12 @@ def choices(matcher, pairs, label):
             state = stage(state, matcher)
         t0 = time.perf_counter()
         state = choose_model(state, matcher)  # the pipeline's own stage
-        name, losses = state.model_name, state.info.get("model_losses")
-        rows.append(dict(a=os.path.basename(a), b=os.path.basename(b), chosen=name, losses=losses,
+        name = state.model_name
+        scores = state.info.get("model_distances") or state.info.get("model_losses")
+        rows.append(dict(a=os.path.basename(a), b=os.path.basename(b), chosen=name,
+                         by="spectra" if "model_distances" in state.info else "loss", scores=scores,
                          seconds=time.perf_counter() - t0))
-        print(f"  [{label}] {n + 1}/{len(pairs)} {rows[-1]['a']} -> {rows[-1]['b']}: {name} {losses} "
+        print(f"  [{label}] {n + 1}/{len(pairs)} {rows[-1]['a']} -> {rows[-1]['b']}: {name} {scores} "
               f"({time.perf_counter() - t:.1f} s)", flush=True)
     return rows
 

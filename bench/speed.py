@@ -2,6 +2,7 @@
 
     python bench/speed.py [--sizes 5k,50k,200k] [--repeats 3] [--tta auto,30] [--train-steps 3]
     python bench/speed.py --markdown-only   # rewrite the Speed section of BENCHMARKS.md from speed.json
+    python bench/speed.py --urssm DIR --repeats 3   # against URSSM (bench/urssm_peer.py), and batch mode
 
 Meshes: ~5k is FAUST_r tr_reg_080 -> 085 (or the 3k CC0 examples without the data); ~50k and
 ~200k are the CC0 MakeHuman body (examples/meshes/full, 13k vertices) midpoint-subdivided once and twice, rest -> run pose. Each measurement runs the real
@@ -81,17 +82,18 @@ def batch_pairs(size: str, a: str, b: str) -> list[tuple[str, str]]:
     return [(a, b), (b, a)]
 
 
-def batch_seconds_per_pair(fm, pairs, tmp, env, repeats: int) -> float:
+def batch_seconds_per_pair(fm, pairs, tmp, env, repeats: int, tta: str | None = "0") -> float:
     """Median over repeats of (T(all pairs) - T(first pair)) / (pairs - 1) for one
-    `fmatch match --pairs` process each, warm cache, no TTA: the cost of one more pair in a
-    batch, without process start, imports and model load."""
+    `fmatch match --pairs` process each, warm cache, --tta tta (None: the default): the cost of
+    one more pair in a batch, without process start, imports and model load."""
     files = []
     for n in (1, len(pairs)):
         f = os.path.join(tmp, f"pairs{n}.txt")
         with open(f, "w") as fh:
             fh.writelines(f"{x} {y}\n" for x, y in pairs[:n])
         files.append(f)
-    run = lambda f, d: timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, d), "--tta", "0", "-q"], env)[0]
+    extra = [] if tta is None else ["--tta", tta]
+    run = lambda f, d: timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, d), "-q"] + extra, env)[0]
     run(files[1], "batch-warmup")  # fills the cache for every shape
     per = []
     for r in range(repeats):
@@ -127,10 +129,77 @@ def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
     print(json.dumps(dict(seconds=statistics.median(times[1:]), peak_mb=peak)))
 
 
+PEER_PAIRS = (("faust", "tr_reg_080", "tr_reg_085"), ("faust", "tr_reg_081", "tr_reg_090"),
+              ("smal", "00028740_ferrari", "00057894_ferrari"), ("smal", "MaleLion800", "hippo_alpha"))
+
+
+def peer_rows(urssm_dir: str, repeats: int, tmp: str, jobs_pairs: int = 10) -> dict:
+    """The default against URSSM (bench/urssm_peer.py: its released code and checkpoint, no
+    refinement), each pair from scratch in a fresh process (fmatch with an empty spectral cache),
+    median wall seconds over `repeats` runs, the runs of each repeat interleaved; then batch
+    mode on every pair of 5 FAUST_r test shapes (one process, warm cache) and --jobs 2."""
+    from urssm_peer import urssm_commit, urssm_time
+
+    data = os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
+    fm = [sys.executable, "-m", "fmatch_cli.cli"]
+    rows = {}
+    for dataset, na, nb in PEER_PAIRS:
+        folder = os.path.join(data, {"faust": "FAUST_r", "smal": "SMAL_r"}[dataset], "off")
+        a, b = os.path.join(folder, na + ".off"), os.path.join(folder, nb + ".off")
+        times = {"URSSM": [], "fmatch default": [], "fmatch --tta 0": []}
+        for r in range(repeats):
+            times["URSSM"].append(urssm_time(a, b, urssm_dir, dataset))
+            for label, extra in (("fmatch default", []), ("fmatch --tta 0", ["--tta", "0"])):
+                env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, f"peer-{na}-{label[-1]}-{r}"))
+                times[label].append(timed(fm + ["match", a, b, "-o", os.path.join(tmp, "p.txt"), "-q"] + extra, env)[0])
+        med = {k: statistics.median(v) for k, v in times.items()}
+        rows[f"{dataset} {na} -> {nb}"] = dict(med, ratio=med["fmatch default"] / med["URSSM"])
+        print(f"{na} -> {nb}", json.dumps(rows[f'{dataset} {na} -> {nb}']), flush=True)
+    shapes = [os.path.join(data, "FAUST_r", "off", f"tr_reg_{i:03d}.off") for i in range(80, 100, 4)]
+    pairs = [(x, y) for i, x in enumerate(shapes) for y in shapes[i + 1:]][:jobs_pairs]
+    env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, "peer-batch"))
+    timed(fm + ["preprocess"] + shapes + ["-q"], env)
+    rows["batch"] = dict(per_pair=batch_seconds_per_pair(fm, pairs, tmp, env, repeats, tta=None))
+    f = os.path.join(tmp, "jobs-pairs.txt")
+    with open(f, "w") as fh:
+        fh.writelines(f"{x} {y}\n" for x, y in pairs)
+    for j in (1, 2):
+        rows["batch"][f"jobs {j}"] = statistics.median(
+            timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, f"jobs{j}-{r}"), "-j", str(j), "-q"],
+                  env)[0] for r in range(repeats))
+    rows["batch"]["scaling"] = rows["batch"]["jobs 1"] / rows["batch"]["jobs 2"]
+    rows["urssm_commit"] = urssm_commit(urssm_dir)
+    return rows
+
+
+def write_peer_markdown(peer: dict) -> None:
+    from accuracy import replace_section
+
+    lines = ["## Speed against URSSM", "",
+             "Whole-process wall seconds of one pair from scratch (a fresh process, an empty spectral cache; "
+             "median of the runs), one thread, against URSSM's released code and checkpoint "
+             f"(commit {str(peer.get('urssm_commit'))[:7]}; FAUST_r: faust_scape.pth, its faust.pth is not in the "
+             "release snapshot; no test-time refinement), on one machine in one run:", "",
+             f"    {peer['command']}", "",
+             "| pair | URSSM | fmatch default | fmatch --tta 0 | default / URSSM |", "|---|---|---|---|---|"]
+    for name, row in peer.items():
+        if isinstance(row, dict) and "URSSM" in row:
+            lines.append(f"| {name} | {row['URSSM']:.2f} | {row['fmatch default']:.2f} | {row['fmatch --tta 0']:.2f} "
+                         f"| {row['ratio']:.2f} |")
+    b = peer["batch"]
+    lines += ["", f"Batch mode (`fmatch match --pairs`, warm cache), every pair of 5 FAUST_r test shapes (10 pairs): "
+              f"{b['per_pair']:.2f} s per pair more in one process (the cost of one more pair, without start-up); "
+              f"the 10 pairs take {b['jobs 1']:.1f} s with `--jobs 1` and {b['jobs 2']:.1f} s with `--jobs 2` "
+              f"({b['scaling']:.2f}x). {peer['cpu']}, commit {peer['commit']}.", ""]
+    replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Speed against URSSM", "\n".join(lines))
+
+
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--train-step-child":
         return train_step_seconds(sys.argv[2], sys.argv[3], int(sys.argv[4]))
     ap = argparse.ArgumentParser()
+    ap.add_argument("--urssm", default=None, metavar="DIR",
+                    help="only the comparison with URSSM's checkout DIR (bench/urssm_peer.py) and batch mode")
     ap.add_argument("--sizes", default="5k,50k,200k")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tta", default="auto,30", help="TTA step counts or auto, comma-separated (one column each)")
@@ -147,8 +216,20 @@ def main():
         with open(res_path) as fh:
             results = json.load(fh)
     if args.markdown_only:
-        return write_markdown(results)
+        write_markdown(results)
+        return write_peer_markdown(results["peers"]) if "peers" in results else None
     command = "python bench/speed.py " + " ".join(sys.argv[1:])
+    sys.path.insert(0, HERE)
+    if args.urssm:
+        from accuracy import cpu_name, git_commit
+
+        with tempfile.TemporaryDirectory() as tmp:
+            results["peers"] = dict(peer_rows(args.urssm, args.repeats, tmp), command=command, cpu=cpu_name(),
+                                    commit=git_commit())
+        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+        with open(res_path, "w") as fh:
+            json.dump(results, fh, indent=1)
+        return write_peer_markdown(results["peers"])
     from fmatch_cli.io.mesh import load_mesh
 
     ttas = [x if x == "auto" else int(x) for x in str(args.tta).split(",") if x]
@@ -208,6 +289,7 @@ def main():
 
 
 def write_markdown(results):
+    results = {k: v for k, v in results.items() if k != "peers"}
     lines = ["## Speed", "", "Median wall seconds of the real `fmatch match` command in a fresh process "
              "(model load included), peak resident memory, one torch thread. Each row's command, CPU and the "
              "commit it measured are listed below the table; compare rows of one CPU only.", ""]

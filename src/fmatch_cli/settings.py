@@ -20,6 +20,9 @@ these tags (docs/defaults.md and experiments/ have the tables):
                   (0.22 at most) (docs/partial.md)
     [wind-val]    FAUST_r and SMAL_r training shapes are all wound outward (0.027 or more)
                   (geometry/orientation.py; docs/input.md)
+    [kind-val]    FAUST_r and SMAL_r training shapes with their own subject left out, remade
+                  (decimated, subdivided, anisotropic, non-uniform, noisy, turned), and SHREC'16's
+                  TOSCA shapes and the CC0 body: 327 shapes (experiments/spectral_choice.py)
     [cost]        a bound on time or memory, not an accuracy choice
 
 The CLI reads its defaults from here, `--set section.key=VALUE` and `--config FILE.toml`
@@ -60,6 +63,7 @@ class PoseSettings:
     coord_weight: float = 1.0      # the canonical-pose coordinates' weight in the searches; [tta-val], [parts-val]
     deform: bool = True            # the deformation refinement, full pairs up to refine.max_targets; [smal-train]
     deform_stages: list = field(default_factory=lambda: [[30, 128.0], [100, 256.0]])  # (modes, weight); [smal-train]
+    stage_transport: bool = True   # the transport plan ends the refinement before each stage, not only the last; [smal-train]
     partial_deform: bool = False   # the deformation refinement for a partial A too; [parts-val]
     partial_any_up: bool = False   # a partial A's frames: any principal axis up, not only the second; [parts-val]
 
@@ -67,8 +71,9 @@ class PoseSettings:
 @dataclass
 class TTASettings:
     """Test-time adaptation (docs/tta.md). `--tta auto`: a full pair's map of the trained weights
-    at least `confident` is kept; a less confident one adapts far_scope for doubtful_steps steps
-    and, with `select`, the less distorted of the two maps is written. A part adapts where it is
+    at least `confident` is kept; a less confident one is written as it is with a warning (the
+    default, doubtful_steps 0) or adapts far_scope for doubtful_steps steps and, with `select`,
+    the less distorted of the two maps is written. A part adapts where it is
     not placed on B. Without the confidence test (confident none) the first loss decides: below
     far_loss near_scope adapts up to max_steps, above it far_scope up to far_max_steps, each
     stopping where the loss stops falling (window, min_drop). `--tta N`: N steps of `scope`."""
@@ -84,7 +89,7 @@ class TTASettings:
     far_max_steps: int = 60        # step budget with far_scope; [tta-val]
     near_scope: str = "last"       # scope near training; [tta-val]
     confident: float | None = 0.5  # a full pair's map this confident is kept unadapted (none: no test); [tta-val]
-    doubtful_steps: int = 60       # far_scope steps after a map below `confident`; [tta-val]
+    doubtful_steps: int = 0        # far_scope steps after a map below `confident` (0: keep it, warn); [tta-val], [cost]
     select: bool = True            # after a doubtful map keep the less distorted of the two; [tta-val]
 
 
@@ -146,9 +151,12 @@ class CoverageSettings:
 
 @dataclass
 class ModelChoiceSettings:
-    """`--model auto`: the shipped model with the lowest unsupervised loss on the pair (docs/model-choice.md)."""
+    """`--model auto`: for two whole shapes the shipped model whose training shapes have the
+    nearest Laplacian spectra; for a partial A the partial-shape model with the lowest
+    unsupervised loss on the pair (docs/model-choice.md)."""
 
-    sample: int = 1000             # vertices per shape in the loss; [tta-val]
+    eigenvalues: int = 10          # eigenvalues in the spectral signature (10, 20, 30, 40, 60); [kind-val]
+    sample: int = 1000             # vertices per shape in the loss (a partial A, a model's frames); [tta-val]
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Matching one pair: the pipeline of stages (pipeline.py) and what they call.
 
     pipeline.py     PairState, the stage list, Matcher, MatchResult
-    model_choice.py the shipped model (and frames) whose unsupervised loss on the pair is lowest
+    model_choice.py the shipped model that fits a pair (nearest training spectra; a part: lowest loss), its frames
     network_map.py  feature maps, ZoomOut refinement with features and coordinates, deformation
     partial.py      a partial A: detection, rigid placement, the anchored map of its largest piece
     anchors.py      the anchored map: graph distances to anchors on a placed piece

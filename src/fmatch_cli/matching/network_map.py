@@ -78,7 +78,8 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
                 bijective: bool = True, faces_a=None, sinkhorn: bool = True, step: int = DEFAULTS.refine.step,
                 axes: int = DEFAULTS.refine.feature_axes, coord_weight: float = 0.0, coord_shift: bool = False,
                 deform=(), aligned: bool = False,
-                transport_eps: float = DEFAULTS.refine.transport_eps, transport_iters: int = DEFAULTS.refine.transport_iters):
+                transport_eps: float = DEFAULTS.refine.transport_eps, transport_iters: int = DEFAULTS.refine.transport_iters,
+                stage_transport: bool = DEFAULTS.pose.stage_transport):
     """(p2p_ab, C_ba (k, k), p2p_ba or None) from network features (cleaned vertices).
 
     Each vertex of A goes to the vertex of B with the most similar feature (cosine); ZoomOut
@@ -99,17 +100,20 @@ def network_p2p(F_a, F_b, ops_a: ShapeOps, ops_b: ShapeOps, faces_b=None, max_ta
     deform (with coord_weight > 0): stages (m, w) of the deformation refinement (deform.py):
     A's aligned coordinates moved along the map by its displacement low-passed to m
     eigenfunctions, then the refinement run again with coordinate weight w. aligned: A's
-    coordinates are already in B's frame (no heading test)."""
+    coordinates are already in B's frame (no heading test). stage_transport: the transport plan
+    (sinkhorn) ends the refinement before each stage too, not only the last."""
     maps = _network_maps(F_a, F_b, ops_a, ops_b, faces_b, max_targets, refine, feature_weight, bijective, faces_a,
                          sinkhorn, step, axes, coord_weight, coord_shift, aligned, transport_eps, transport_iters)
     if not deform or coord_weight <= 0:
         return maps[:3]
     X_a = maps[3]
-    for m, w in deform:  # each stage runs the whole refinement again (one iteration at all k alone does worse)
+    for n, (m, w) in enumerate(deform):  # each stage runs the whole refinement again (one iteration at all k
+        # alone does worse)
         moved = dataclasses.replace(ops_a, xyz=smooth_displacement(X_a, ops_b.xyz[maps[0]], ops_a.evecs,
                                                                    ops_a.evecs_trans, m))
         maps = _network_maps(F_a, F_b, moved, ops_b, faces_b, max_targets, refine, feature_weight, bijective,
-                             faces_a, sinkhorn, step, axes, w, False, True, transport_eps, transport_iters)
+                             faces_a, sinkhorn and (stage_transport or n == len(deform) - 1), step, axes, w, False,
+                             True, transport_eps, transport_iters)
     return maps[:3]
 
 

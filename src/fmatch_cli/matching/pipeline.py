@@ -14,6 +14,9 @@ vertices (unit-area, centred shapes); the result indexes the user's original ver
 """
 from __future__ import annotations
 
+import collections
+import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -71,6 +74,20 @@ class Shape:
     spectral: object
     ops: ShapeOps
     area: float
+    key: tuple | None = None  # (path, size, mtime) of a file input: what Matcher.reused keys on
+    loaded_ops: ShapeOps | None = None  # ops as loaded (stages may replace ops: frames, a part's area)
+
+
+def file_key(source) -> tuple | None:
+    """(absolute path, size, mtime_ns) of a mesh file input; None for an in-memory mesh or a
+    missing file (load reports it)."""
+    if not isinstance(source, (str, os.PathLike)):
+        return None
+    try:
+        st = os.stat(source)
+    except OSError:
+        return None
+    return os.path.abspath(source), st.st_size, st.st_mtime_ns
 
 
 @dataclass
@@ -104,7 +121,9 @@ class PairState:
 
 
 class Matcher:
-    """Loads the models once and matches many pairs (shared spectral cache).
+    """Loads the models once and matches many pairs (shared spectral cache). The last
+    `reuse` file inputs stay in memory, loaded and with the trained weights' features of a
+    model without frames to choose, so that a shape in many pairs is prepared once.
 
     model: a shipped model name, a checkpoint path, or "auto" / None (per pair the shipped model
     that fits it, model_choice.py); method "network" or "zoomout" (no trained model); tta:
@@ -112,8 +131,10 @@ class Matcher:
     settings: settings.Settings (every tuned value) [default: Settings()]."""
 
     def __init__(self, model: str | None = None, method: str = "network", tta: int | str | None = None,
-                 device="cpu", cache_dir=None, k: int | None = None, settings: Settings | None = None):
+                 device="cpu", cache_dir=None, k: int | None = None, settings: Settings | None = None,
+                 reuse: int = 16):
         self.method, self.device, self.cache_dir = method, torch.device(device), cache_dir
+        self.reuse, self._reused = reuse, collections.OrderedDict()  # key -> Shape or (F,)
         self.settings = DEFAULTS if settings is None else settings
         if method == "network":
             auto = model in (None, AUTO)
@@ -137,6 +158,26 @@ class Matcher:
             self.stages = ZOOMOUT
         else:
             raise FmatchError(f"unknown method '{method}' (network, zoomout)")
+
+    def reused(self, key, make):
+        """make()'s value, kept for the last `reuse` keys (None: not kept)."""
+        if key is None or self.reuse <= 0:
+            return make()
+        if key in self._reused:
+            self._reused.move_to_end(key)
+            return self._reused[key]
+        value = self._reused[key] = make()
+        while len(self._reused) > self.reuse * 2:  # a shape and one model's features each
+            self._reused.popitem(last=False)
+        return value
+
+    def trained_features(self, name: str, shape: Shape, ops) -> torch.Tensor:
+        """The trained weights' features (n, c) of ops, one of shape's: kept with the shape
+        (reused) where ops are the shape's as loaded (no frames, not rescaled as a part)."""
+        model = self.models[name] if name in self.models else self.partial_models[name]
+        with torch.no_grad():
+            return self.reused(None if ops is not shape.loaded_ops or shape.key is None else ("features", name, shape.key),
+                               lambda: model.features(ops))
 
     def match(self, a, b, both: bool = False, partial: bool | None = None,
               coverage: bool | None = None) -> MatchResult:
@@ -176,9 +217,14 @@ def result(state: PairState) -> MatchResult:
 def load(state: PairState, m: Matcher) -> PairState:
     """Read, validate and preprocess both inputs (cached spectral stage)."""
     def shape(source):
-        p = m.settings.partial
-        mesh, spectral, _ = load_shape(source, m.k, m.cache_dir, inward=p.inward_volume, min_boundary=p.min_boundary)
-        return Shape(mesh, spectral, ShapeOps.from_shape(spectral, m.device), mesh_area(mesh, spectral.scale))
+        p, key = m.settings.partial, file_key(source)
+
+        def make():
+            mesh, spectral, _ = load_shape(source, m.k, m.cache_dir, inward=p.inward_volume,
+                                           min_boundary=p.min_boundary)
+            ops = ShapeOps.from_shape(spectral, m.device)
+            return Shape(mesh, spectral, ops, mesh_area(mesh, spectral.scale), key, ops)
+        return dataclasses.replace(m.reused(None if key is None else ("shape",) + key, make))  # stages replace ops
 
     state.a, state.b = shape(state.source_a), shape(state.source_b)
     return state
@@ -197,7 +243,7 @@ def detect_partial(state: PairState, m: Matcher) -> PairState:
 
 
 def choose_model(state: PairState, m: Matcher) -> PairState:
-    """The model (the one given, or the shipped model whose loss on the pair is lowest), the
+    """The model (the one given, or the shipped model that fits the pair: model_choice.py), the
     frames it matches in, and the network map's options for the pair."""
     s, info = m.settings, state.info
     if state.partial:  # A at B's scale, as the partial shapes of training (ShapeOps.at_area)
@@ -205,10 +251,15 @@ def choose_model(state: PairState, m: Matcher) -> PairState:
         state.a.ops = state.a.ops.at_area(min(state.area_ratio, 1.0))
     models = m.partial_models if state.partial else m.models
     any_up = bool(state.partial) and s.pose.partial_any_up
-    name, losses, state.a.ops, state.b.ops, pose, state.trained_features = pick_model(
-        models, state.a.ops, state.b.ops, state.diag_a, any_up_a=any_up, sample=s.model_choice.sample)
-    if losses is not None and len(losses) > 1:
-        info["model_losses"] = losses
+    def trained(name, ops):  # reused where a shape is in several pairs (Matcher.trained_features)
+        return m.trained_features(name, state.a if ops is state.a.ops else state.b, ops)
+
+    name, scores, state.a.ops, state.b.ops, pose, state.trained_features = pick_model(
+        models, state.a.ops, state.b.ops, state.diag_a, any_up_a=any_up, sample=s.model_choice.sample,
+        evals=(state.a.spectral.evals, state.b.spectral.evals), eigenvalues=s.model_choice.eigenvalues,
+        features=trained)
+    if scores is not None and len(scores) > 1:  # spectral distances (whole shapes) or losses (a partial A)
+        info["model_distances" if state.diag_a is None else "model_losses"] = scores
     info["model"] = state.model_name = name
     state.model = models[name]
     if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
@@ -234,7 +285,8 @@ def map_options(state: PairState, m: Matcher) -> dict:
     return dict(refine=r.start, feature_weight=r.feature_weight, bijective=bijective,
                 sinkhorn=r.transport and bijective,  # the plan ends the both-ways refinement only
                 coord_weight=coord, coord_shift=bool(state.partial),
-                deform=[list(st) for st in pose.deform_stages] if deform else [], **search)
+                deform=[list(st) for st in pose.deform_stages] if deform else [], stage_transport=pose.stage_transport,
+                **search)
 
 
 REPORTED_OPTIONS = ("refine", "feature_weight", "bijective", "sinkhorn", "coord_weight", "coord_shift", "deform")
@@ -253,8 +305,8 @@ def features(state: PairState, m: Matcher) -> PairState:
         if state.trained_features is not None:  # computed by choose_model: the same forward pass
             state.F_a, state.F_b = state.trained_features
         else:
-            with torch.no_grad():
-                state.F_a, state.F_b = state.model.features(ops_a), state.model.features(ops_b)
+            state.F_a = m.trained_features(state.model_name, state.a, ops_a)
+            state.F_b = m.trained_features(state.model_name, state.b, ops_b)
         if m.tta == 0:
             state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="fixed")
     elif m.tta == "auto":
@@ -310,7 +362,7 @@ MAP_STAGES = (network_map, place_part, reverse_map, confidence)
 
 def adapt(state: PairState, m: Matcher) -> PairState:
     """Where the TTA rule read the trained weights' map first: keep it where it is confident
-    (a full pair) or placed (a part); else adapt the model (adaptive_tta), map again
+    (a full pair; a doubtful one too with tta.doubtful_steps 0) or placed (a part); else adapt the model (adaptive_tta), map again
     (MAP_STAGES) and, for a full pair with tta.select, keep the less distorted of the two maps.
     Then the info of the adaptation, the map options and the model's lambda and gamma."""
     t, info = m.settings.tta, state.info
@@ -321,6 +373,8 @@ def adapt(state: PairState, m: Matcher) -> PairState:
         else:
             info["tta_confidence_first"] = state.confident["confidence"]
             keep, stop = state.confident["confidence"] >= t.confident, "confident"
+            if not keep and t.doubtful_steps == 0:  # a doubtful map is written as it is, and reported
+                keep, stop = True, "doubtful"
         state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop=stop)
         if not keep:
             trained, first = state.model, (state.p2p_ab, state.C_ba, state.p2p_ba, state.confident)
