@@ -189,7 +189,7 @@ class TestAdaptiveTTA(unittest.TestCase):
     def test_cli_summary_says_the_trained_weights_map_was_kept(self):
         out = os.path.join(self.tmp.name, "kept.txt")
         args = ["match", self.files[0], self.files[0], "-o", out, "--model", self.model_path,
-                "--cache-dir", self.cache]
+                "--cache-dir", self.cache, "--set", "tta.doubtful_steps=3"]
         with mock.patch("fmatch_cli.matching.pipeline.map_distortions", return_value=[0.1, 0.2]):
             r = CliRunner().invoke(cli, args)
         self.assertEqual(r.exit_code, 0, r.output)
@@ -203,10 +203,15 @@ class TestAdaptiveTTA(unittest.TestCase):
         r = subprocess.run(base + ["--json"], capture_output=True, text=True)
         self.assertEqual(r.returncode, 0, r.stderr)
         info = json.loads(r.stdout)
-        # a sphere's map to itself is ambiguous (its symmetries), so the tiny model's is doubtful
+        # a sphere's map to itself is ambiguous (its symmetries), so the tiny model's is doubtful:
+        # by default written as it is, with the warning
         self.assertLess(info["tta_confidence_first"], 0.5)
-        self.assertEqual((info["tta"], info["tta_scope"]), ("auto", "head"))
-        self.assertGreater(info["tta_steps"], 0)
+        self.assertEqual((info["tta"], info["tta_stop"], info["tta_steps"]), ("auto", "doubtful", 0))
+        self.assertEqual(info["confidence"], info["tta_confidence_first"])
+        r = subprocess.run(base + ["--json", "--set", "tta.doubtful_steps=3"], capture_output=True, text=True)
+        self.assertEqual(r.returncode, 0, r.stderr)
+        info = json.loads(r.stdout)
+        self.assertEqual((info["tta"], info["tta_scope"], info["tta_steps"]), ("auto", "head", 3))
         r = subprocess.run(base + ["--tta", "often"], capture_output=True, text=True)
         self.assertEqual(r.returncode, 2)
         self.assertIn("expected 'auto' or a number of steps", r.stderr)
