@@ -218,7 +218,8 @@ def main():
     if args.markdown_only:
         write_markdown(results)
         return write_peer_markdown(results["peers"]) if "peers" in results else None
-    command = "python bench/speed.py " + " ".join(sys.argv[1:])
+    argv = ["DIR" if i > 1 and sys.argv[i - 1] == "--urssm" else a for i, a in enumerate(sys.argv) if i]
+    command = "python bench/speed.py " + " ".join(argv)  # URSSM's checkout: a path of this machine
     sys.path.insert(0, HERE)
     if args.urssm:
         from accuracy import cpu_name, git_commit
