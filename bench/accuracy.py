@@ -81,11 +81,12 @@ def run(matcher, pairs, label, progress=True):
     """Match every pair; the row: mean error, AUC, median seconds, per-pair errors, TTA steps,
     and each pair's confidence and residuals with their Spearman rank correlation to the error."""
     geo, errs, secs, per_pair, steps, scopes, first, conf, resid, chosen = {}, [], [], [], [], [], [], [], [], []
-    distortions, kept = [], []
+    distortions, kept, matched = [], [], []  # matched: the pipeline's seconds after the spectral stage
     for n, (a, b, ga, gb) in enumerate(pairs):
         t = time.perf_counter()
         res = matcher.match(a, b)
         secs.append(time.perf_counter() - t)
+        matched.append(res.seconds["total"] - res.seconds.get("load", 0.0))
         steps.append(res.info.get("tta_steps", 0))
         scopes.append(res.info.get("tta_scope") or "-")
         first.append(res.info.get("tta_loss_first"))
@@ -114,8 +115,8 @@ def run(matcher, pairs, label, progress=True):
                 models={m: chosen.count(m) for m in set(chosen)},
                 per_pair=per_pair, per_pair_tta_steps=steps, per_pair_tta_loss_first=first,
                 per_pair_tta_distortions=distortions, per_pair_tta_kept=kept,
-                seconds=[round(s, 3) for s in secs], confidence=conf, residuals=resid,
-                spearman=spearman(conf, per_pair))
+                seconds=[round(s, 3) for s in secs], match_seconds=[round(s, 3) for s in matched],
+                confidence=conf, residuals=resid, spearman=spearman(conf, per_pair))
 
 
 def spearman(x, y) -> float | None:
@@ -222,7 +223,7 @@ def merge_parts(results) -> dict:
             row = dict(parts[1], pairs=total, command=parts[1]["command"].replace(f" --zoomout-part 1/{n}", "")
                        .replace(f" --tta-part 1/{n}", "").replace(f" --network-part 1/{n}", ""))
             for key in ("per_pair", "per_pair_tta_steps", "per_pair_tta_loss_first", "per_pair_tta_distortions",
-                        "per_pair_tta_kept", "seconds", "confidence", "residuals"):
+                        "per_pair_tta_kept", "seconds", "match_seconds", "confidence", "residuals"):
                 if key in row:
                     row[key] = [None] * total
                     for i, p in parts.items():

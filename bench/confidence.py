@@ -55,21 +55,29 @@ def faust_mixed(pairs, m):
     return subset(same, m // 2) + subset(other, m - m // 2)
 
 
-def fit(rows, l2: float = 1e-2):
+BAD_ERROR = 15.0  # a map this wrong must not be reported at 0.5 or more (docs/confidence.md)
+
+
+def fit(rows, l2: float = 1e-2, bad_weight: float = 1.0):
     """Logistic regression of 'error < GOOD_ERROR' on the residual features, weights kept <= 0, with
-    a small L2 penalty on the standardised weights: (intercept, weights)."""
+    a small L2 penalty on the standardised weights: (intercept, weights). bad_weight: the weight
+    of a map with error over BAD_ERROR against 1 for the others (a missed wrong map costs more
+    than a warned good one)."""
     from scipy.optimize import minimize
 
     X = np.array([confidence.features(r) for r in rows["residuals"]])
-    y = (np.array(rows["error"]) < DEFAULTS.confidence.good_error).astype(float)
+    err = np.array(rows["error"])
+    y = (err < DEFAULTS.confidence.good_error).astype(float)
+    c = np.where(err > BAD_ERROR, bad_weight, 1.0)
+    c = c / c.mean()
     mu, sd = X.mean(0), X.std(0) + 1e-12
     Z = (X - mu) / sd
 
     def loss(w):
         z = w[0] + Z @ w[1:]
         p = 1 / (1 + np.exp(-z))
-        g = p - y
-        return (np.logaddexp(0, z) - y * z).mean() + l2 * (w[1:] ** 2).sum(), \
+        g = c * (p - y)
+        return (c * (np.logaddexp(0, z) - y * z)).mean() + l2 * (w[1:] ** 2).sum(), \
             np.concatenate([[g.mean()], Z.T @ g / len(y) + 2 * l2 * w[1:]])
 
     # weights <= 0: a larger residual never raises the confidence
@@ -89,6 +97,11 @@ def main():
     ap.add_argument("--tta", type=int, default=0)
     ap.add_argument("--groups", default=",".join(f"{d}:{m}" for d, m in GROUPS))
     ap.add_argument("--fit-only", action="store_true", help="val: refit from confidence_val.json")
+    ap.add_argument("--calibration", default=None, metavar="JSON",
+                    help="val: fit on the other-source pairs of bench/calibration.py too (its 'after' rows but "
+                         "the flip group, with residuals)")
+    ap.add_argument("--bad-weight", type=float, default=1.0,
+                    help="val: weight of a map with error over 15 in the fit (1: plain logistic regression)")
     ap.add_argument("--no-markdown", action="store_true")
     ap.add_argument("--markdown-only", action="store_true",
                     help="rewrite the Confidence section of BENCHMARKS.md from confidence.json; nothing is measured")
@@ -132,14 +145,31 @@ def main():
               f"Spearman(confidence, error) {r['spearman']}", flush=True)
     if args.split == "val":
         rows = {"error": [], "residuals": []}
+        source = []
         for g in results.values():
             rows["error"] += g["error"]
             rows["residuals"] += g["residuals"]
-        b, w = fit(rows)
+            source += ["training pairs"] * len(g["error"])
+        if args.calibration:
+            with open(args.calibration) as fh:
+                cal = [r for r in json.load(fh)["after"]["per_pair"] if r["group"] != "flip"]
+            rows["error"] += [r["error"] for r in cal]
+            rows["residuals"] += [r["residuals"] for r in cal]
+            source += ["other-source pairs"] * len(cal)
+        b, w = fit(rows, bad_weight=args.bad_weight)
         print("confidence.intercept =", round(b, 3))
         print("confidence.weights =", {n: round(float(x), 3) for n, x in zip(confidence.NAMES, w)})
-        conf = [confidence.score(r, b, w) for r in rows["residuals"]]
-        print("Spearman on the validation pairs with these weights:", spearman(conf, rows["error"]))
+        conf = np.array([confidence.score(r, b, w) for r in rows["residuals"]])
+        print("Spearman on the validation pairs with these weights:", spearman(list(conf), rows["error"]))
+        err, source = np.array(rows["error"]), np.array(source)
+        for name in sorted(set(source)) + ["all"]:
+            sel = np.ones(len(err), bool) if name == "all" else source == name
+            high, low = sel & (conf >= 0.8), sel & (conf < DEFAULTS.confidence.low)
+            print(f"{name}: {int(sel.sum())} maps; at >= 0.8: {int(high.sum())}, error < 5 on "
+                  f"{int((err[high] < DEFAULTS.confidence.good_error).sum())}; error > {BAD_ERROR:g} at >= 0.5: "
+                  f"{int((sel & (err > BAD_ERROR) & ~low).sum())}; warned (< 0.5): good maps "
+                  f"{int((low & (err < DEFAULTS.confidence.good_error)).sum())}, "
+                  f"others {int((low & (err >= DEFAULTS.confidence.good_error)).sum())}")
         return
     if not args.no_markdown:
         replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Confidence", markdown(results))
