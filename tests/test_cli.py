@@ -136,6 +136,21 @@ def test_train_on_partial_shapes_records_the_options(dataset, tmp_path):
     assert not (tmp_path / "bad.pt").exists()
 
 
+def test_train_on_remeshed_shapes_records_the_options(dataset, tmp_path):
+    out = tmp_path / "remesh.pt"
+    code, _, err = _train(dataset, out, tmp_path / "cache", "--remesh", 1, "--remesh-variants", 2)
+    assert code == 0, err
+    assert "remeshed shapes: 6 in the pool (" in " ".join(err.split())
+    ckpt = read_checkpoint(str(out))
+    assert (ckpt["config"]["train"]["remesh"], ckpt["config"]["train"]["remesh_variants"]) == (1.0, 2)
+    assert "remesh_rng" in ckpt["train_state"]
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--remesh-variants", 3)
+    assert code == 2 and "--remesh-variants needs --remesh" in err, err
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--remesh", 1.5)
+    assert code == 2 and "'--remesh'" in err and "Traceback" not in err, err
+    assert not (tmp_path / "bad.pt").exists()
+
+
 def test_train_on_small_parts_records_the_smallest_share(dataset, tmp_path):
     out = tmp_path / "small.pt"
     code, _, err = _train(dataset, out, tmp_path / "cache", "--partial", 1, "--partial-variants", 2,

@@ -180,6 +180,101 @@ class TestTraining(unittest.TestCase):
         with self.assertRaisesRegex(CheckpointError, "partial_rng"):
             Trainer(self.files, cfg(), plain, cache_dir=self.cache, resume=True, log=lambda *x: None)
 
+    def test_remesh_steps_pair_a_shape_with_a_remeshed_copy_of_y(self):
+        """--remesh 1: every step's Y is a pool copy of shape j (a whole shape, no partial
+        target); X stays the shape i. The pool is the same for the same seed."""
+        out = os.path.join(self.tmp.name, "remesh.pt")
+        logged, progress = [], []
+        tr = Trainer(self.files, small_cfg(4, remesh=1.0, remesh_variants=2), out, cache_dir=self.cache,
+                     log=logged.append, on_pool=lambda done, total: progress.append((done, total)))
+        self.assertEqual([len(r) for r in tr.remade], [2, 2, 2])
+        self.assertEqual(tr.pool, [])
+        self.assertEqual(progress[-1], (6, 6))
+        self.assertIn("remeshed shapes: 6 in the pool (", logged[0])
+        counts = [r.n_vertices for rs in tr.remade for r in rs]
+        self.assertTrue(all(0.55 * 642 < n < 4.4 * 642 for n in counts) and len(set(counts)) > 1, counts)
+        seen = []
+        loss = tr._loss
+
+        def spy(ops_x, ops_y, augment, partial_y=None):
+            seen.append((ops_x, ops_y, partial_y))
+            return loss(ops_x, ops_y, augment, partial_y)
+
+        tr._loss = spy
+        tr.run()
+        self.assertEqual(len(seen), 4)
+        copies = {id(r.ops): r for rs in tr.remade for r in rs}
+        for ops_x, ops_y, diag in seen:
+            self.assertTrue(any(ops_x is o for o in tr.ops))
+            self.assertIn(id(ops_y), copies)
+            self.assertIsNone(diag)
+        ckpt = read_checkpoint(out)
+        self.assertEqual((ckpt["config"]["train"]["remesh"], ckpt["config"]["train"]["remesh_variants"]), (1.0, 2))
+        self.assertIn("remesh_rng", ckpt["train_state"])
+        self.assertNotIn("partial_rng", ckpt["train_state"])
+        xyz = lambda t: [r.ops.xyz for rs in t.remade for r in rs]
+        again = Trainer(self.files, small_cfg(4, remesh=1.0, remesh_variants=2), out, cache_dir=self.cache,
+                        log=lambda *x: None)
+        self.assertTrue(all(torch.equal(a, b) for a, b in zip(xyz(tr), xyz(again))))
+        other = Trainer(self.files, small_cfg(4, remesh=1.0, remesh_variants=2, seed=1), out, cache_dir=self.cache,
+                        log=lambda *x: None)
+        self.assertFalse(all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(xyz(tr), xyz(other))))
+        plain = Trainer(self.files, small_cfg(1), out, cache_dir=self.cache, log=lambda *x: None)
+        before = plain.remesh_rng.bit_generator.state
+        plain.run()
+        self.assertEqual((plain.remade, plain.remesh_rng.bit_generator.state), ([], before))
+
+    def test_resume_with_remeshed_and_partial_shapes_reproduces_the_uninterrupted_run(self):
+        """Partial first, else remeshed: both kinds of Y occur, and a resume continues exactly."""
+        cfg = lambda **kw: small_cfg(6, **{**dict(partial=0.3, partial_variants=2, remesh=0.6, remesh_variants=2),
+                                           **kw})
+        a = os.path.join(self.tmp.name, "ra.pt")
+        b = os.path.join(self.tmp.name, "rb.pt")
+        first = Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None)
+        draws = [first._draw() for _ in range(6)]
+        self.assertEqual({None if y is None else y[0] for _, _, y in draws}, {None, "partial", "remesh"})
+        Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None).run()
+
+        def interrupt(step, stats):
+            if step == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        with self.assertRaises(KeyboardInterrupt):
+            Trainer(self.files, cfg(), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
+        resumed = Trainer(self.files, cfg(), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
+        self.assertEqual(resumed.step, 3)
+        resumed.run()
+        sa, sb = read_checkpoint(a), read_checkpoint(b)
+        self.assertEqual(sa["train_state"]["remesh_rng"], sb["train_state"]["remesh_rng"])
+        for name in sa["model"]:
+            self.assertTrue(torch.equal(sa["model"][name], sb["model"][name]), name)
+        with self.assertWarnsRegex(UserWarning, "--remesh 0.6 --remesh-variants 2; it continues with "
+                                                "--remesh 0.6 --remesh-variants 3"):
+            Trainer(self.files, cfg(remesh_variants=3), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
+        plain = os.path.join(self.tmp.name, "rplain.pt")
+        Trainer(self.files, small_cfg(1), plain, cache_dir=self.cache, log=lambda *x: None).run()
+        with self.assertRaisesRegex(CheckpointError, "remesh_rng"):
+            Trainer(self.files, small_cfg(6, remesh=0.5), plain, cache_dir=self.cache, resume=True,
+                    log=lambda *x: None)
+
+    def test_processes_share_the_remeshed_pools_spectra(self):
+        """remesh_pool's shards (rank, world) together fill the cache with every copy, each once."""
+        from unittest import mock
+
+        from fmatch_cli.io.mesh import load_mesh
+        from fmatch_cli.spectral import cache as cache_mod
+        from fmatch_cli.train.trainer import remesh_pool
+
+        meshes, names = [load_mesh(f) for f in self.files], ["s0", "s1", "s2"]
+        computed, compute = [], cache_mod.compute_spectral
+        cache = os.path.join(self.tmp.name, "shard_cache")
+        with mock.patch.object(cache_mod, "compute_spectral", lambda m, k: computed.append(1) or compute(m, k)):
+            self.assertEqual(remesh_pool(meshes, names, 20, 2, 0, cache, shard=(0, 2)), [])
+            self.assertEqual(len(computed), 3)  # copies 0, 2, 4 of the 6
+            remesh_pool(meshes, names, 20, 2, 0, cache, shard=(1, 2))
+            pool = remesh_pool(meshes, names, 20, 2, 0, cache)
+        self.assertEqual((len(computed), [len(p) for p in pool]), (6, [2, 2, 2]))
+
     def test_bad_checkpoints_give_a_clear_error(self):
         junk = os.path.join(self.tmp.name, "junk.pt")
         with open(junk, "wb") as fh:

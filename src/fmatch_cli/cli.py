@@ -236,10 +236,16 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
 @click.option("--partial-min-area", default=None, type=click.FloatRange(0, 0.8, min_open=True, max_open=True),
               help="With --partial: the smallest share of its shape's area a part keeps [default: 0.5 for plane "
                    "cuts, 0.6 for holes; at most 0.8 and 0.9 either way].")
+@click.option("--remesh", "remesh", default=0.0, show_default=True, type=click.FloatRange(0, 1),
+              help="Share of the steps (of those without a partial shape) that pair a shape with a remeshed "
+                   "copy of another (decimated, anisotropic, subdivided, denser on one side or noisy; 0.6-4x "
+                   "its vertices), from a pool made at the start; see docs/training.md.")
+@click.option("--remesh-variants", default=4, show_default=True, type=click.IntRange(1),
+              help="With --remesh: remeshed copies per training shape in the pool.")
 @common_options()
 def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, sample, w_bij, w_orth, w_couple,
           w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, partial, partial_variants,
-          partial_min_area, cache_dir, device, quiet):
+          partial_min_area, remesh, remesh_variants, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
 
@@ -261,6 +267,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
     for opt in ("--partial-variants", "--partial-min-area"):
         if partial == 0 and opt in _given_options(click.get_current_context()):
             raise click.UsageError(f"{opt} needs --partial FRACTION > 0")
+    if remesh == 0 and "--remesh-variants" in _given_options(click.get_current_context()):
+        raise click.UsageError("--remesh-variants needs --remesh FRACTION > 0")
     if bf16 and not bf16_supported(select_device(device)):
         raise click.UsageError("--bf16: this device has no bfloat16 support (a CPU needs AVX-512-bf16 or AMX)")
     check_writable(out)  # before the training, not after it
@@ -278,7 +286,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
                       checkpoint_every=checkpoint_every, bf16=bf16, partial=partial, partial_variants=partial_variants,
-                      partial_min_area=partial_min_area, model=dict(rotation=pose) if input_type == "xyz" else {})
+                      partial_min_area=partial_min_area, remesh=remesh, remesh_variants=remesh_variants,
+                      model=dict(rotation=pose) if input_type == "xyz" else {})
     con = _console()
     if resume and not os.path.exists(out):
         _console().print(f"--resume: {out} does not exist yet, so this is a new run")
@@ -290,7 +299,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
 
         def on_pool(done, total):
             if not pool_task:
-                pool_task.append(bar.add_task("partial shapes", total=total, info=""))
+                label = " and ".join(w for w, p in (("partial", partial), ("remeshed", remesh)) if p > 0)
+                pool_task.append(bar.add_task(f"{label} shapes", total=total, info=""))
             bar.update(pool_task[0], completed=done)
 
         def on_step(step, st):

@@ -2,13 +2,13 @@
 
 N processes (ranks) train one model together: at every step each rank takes its own pair
 from one seeded pair stream (all ranks draw the step's N pairs, rank r trains on the r-th; with
---partial, each draw also decides from one partial stream whether its Y is a partial shape),
-DDP averages the gradients, and every rank takes the same Adam step, so the weights and the
-learned lambda and gamma stay identical. Backends: gloo on the CPU (one thread per process),
-nccl on CUDA (one GPU per process). Rank 0 alone writes checkpoints and reports progress;
-a checkpoint holds the random state of every rank, so --resume continues exactly with the
-same N, and with another N continues the same pair stream (new ranks start fresh sample
-streams seeded by the seed, their rank and the step).
+--partial and --remesh, each draw also decides from one partial and one remeshing stream
+whether its Y is a partial shape or a remeshed copy), DDP averages the gradients, and every
+rank takes the same Adam step, so the weights and the learned lambda and gamma stay identical.
+Backends: gloo on the CPU (one thread per process), nccl on CUDA (one GPU per process). Rank 0
+alone writes checkpoints and reports progress; a checkpoint holds the random state of every
+rank, so --resume continues exactly with the same N, and with another N continues the same pair
+stream (new ranks start fresh sample streams seeded by the seed, their rank and the step).
 
 Two ways in: `fmatch train --nproc N` starts the N ranks on this machine with
 torch.multiprocessing (`spawn`); `torchrun ... -m fmatch_cli train` makes the fmatch process
@@ -35,7 +35,8 @@ import torch
 from torch import nn
 
 from ..errors import FmatchError, TrainingFailed
-from .trainer import TrainConfig, Trainer, Validator, pair_step_loss, partial_pool, select_device
+from .trainer import (TrainConfig, Trainer, Validator, pair_step_loss, partial_pool, remesh_pool,
+                      select_device)
 
 DEFAULT_TIMEOUT = 600.0
 GRACE_SECONDS = 10.0  # how long the others may take to end after one rank failed
@@ -117,15 +118,19 @@ class DistTrainer(Trainer):
 
     _resumed_rank = False
 
-    def _fill_pool_cache(self, meshes, cache_dir, on_pool):
-        """Each rank computes its share of the partial pool's spectra into the shared cache,
-        then all wait for each other and read the whole pool from it (with no cache, each
-        rank computes it all)."""
+    def _fill_pool_cache(self, meshes, cache_dir, on_done):
+        """Each rank computes its share of the pools' spectra (partial, remeshed) into the
+        shared cache, then all wait for each other and read the whole pools from it (with no
+        cache, each rank computes them all)."""
         if cache_dir is None:
             return
-        cfg = self.cfg
-        partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir, self.device,
-                     on_pool, shard=(self.rank, self.world), min_area=cfg.partial_min_area)
+        cfg, shard = self.cfg, (self.rank, self.world)
+        if cfg.partial > 0:
+            partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir, self.device,
+                         on_done[0], shard=shard, min_area=cfg.partial_min_area)
+        if cfg.remesh > 0:
+            remesh_pool(meshes, self.names, cfg.k, cfg.remesh_variants, cfg.seed, cache_dir, self.device,
+                        on_done[1], shard=shard)
         self._dist.barrier()
 
     def _fresh_rank_streams(self, *words):
@@ -134,7 +139,7 @@ class DistTrainer(Trainer):
         torch.manual_seed(_seed(*words, 1))
 
     def _draw(self):
-        draws = [Trainer._draw(self) for _ in range(self.world)]  # the step's N draws (pair, part)
+        draws = [Trainer._draw(self) for _ in range(self.world)]  # the step's N draws (pair, its Y)
         return draws[self.rank]
 
     def _loss(self, ops_x, ops_y, augment, partial_y=None):
@@ -202,8 +207,9 @@ class ShardedValidator:
 def run_rank(job: TrainJob, rank: int, world: int, local_rank: int, init_method: str = "env://",
              on_step=None, on_start=None, log=print, stop: list | None = None, on_pool=None) -> dict:
     """Train as one rank: join the process group, train, leave it. Rank 0 reports through
-    on_step / on_start / log / on_pool (the partial pool's progress); the others say nothing. `stop`: a list that signal handlers
-    fill before the training loop starts (it becomes the trainer's). Returns result()."""
+    on_step / on_start / log / on_pool (the pools' progress); the others say nothing. `stop`: a
+    list that signal handlers fill before the training loop starts (it becomes the trainer's).
+    Returns result()."""
     import torch.distributed as dist
 
     torch.set_num_threads(1)
@@ -394,7 +400,7 @@ def train_spawned(job: TrainJob, nproc: int, on_step=None, on_start=None, log=pr
 
 def train(job: TrainJob, nproc: int = 1, on_step=None, on_start=None, log=print, on_pool=None) -> dict:
     """`fmatch train`: one process, N spawned ranks, or this process as a torchrun rank.
-    on_pool(done, total): progress of the partial pool (--partial). Returns dict(step, learned,
+    on_pool(done, total): progress of the pools (--partial, --remesh). Returns dict(step, learned,
     stats) (on torchrun ranks other than 0, that rank's view)."""
     el = elastic_rank()
     if el is not None and el[1] > 1:

@@ -8,6 +8,13 @@ random pool shape of j: X = the full shape i, Y' = the part, which is the Y side
 pair_loss(..., partial_y=partial_diag(k, area(Y') / area(Y))), as `match` adapts a partial A to
 a full B (X = B, Y = A): C_xy, from the full shape's coefficients to the part's, is asked for
 C_xy^T C_xy = diag(1 on the first k * area ratio, 0 beyond), and bijectivity on that block only.
+
+Remeshed shapes (cfg.remesh > 0): a pool of cfg.remesh_variants remeshings of each training
+shape (geometry/remesh.py `remade`: decimated, anisotropic, subdivided, denser on one side or
+noisy, REMESH_RANGE x its vertex count) is made the same way, through the spectral stage of whole
+shapes. A step that does not take a part takes, with probability cfg.remesh (its own seeded
+stream), a random pool copy of j as Y: a whole shape like j with another discretisation, so the
+loss is the full pairs' (the unsupervised loss needs no correspondence to j's vertices).
 """
 from __future__ import annotations
 
@@ -47,6 +54,8 @@ class TrainConfig:
     partial: float = 0.0  # share of the steps whose Y is a partial shape (module docstring)
     partial_variants: int = 4  # partial shapes per training shape in the pool
     partial_min_area: float | None = None  # smallest area share of a part (partial_shapes.partial_shape)
+    remesh: float = 0.0  # share of the other steps whose Y is a remeshed copy (module docstring)
+    remesh_variants: int = 4  # remeshed copies per training shape in the pool
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
 
 
@@ -116,7 +125,9 @@ def pair_step_loss(model: FMatchModel, ops_x: ShapeOps, ops_y: ShapeOps, sample:
                      partial_y=partial_y)
 
 
-POOL_STREAM, PARTIAL_STREAM = 1, 2  # seed words of the pool's shapes and of the per-step choice
+POOL_STREAM, PARTIAL_STREAM = 1, 2  # seed words of the partial pool's shapes and of the per-step choice
+REMESH_POOL_STREAM, REMESH_STREAM = 3, 4  # the same for the remeshed pool
+REMESH_RANGE = np.array([0.6, 4.0])  # vertex counts of remade shapes over their shape's: 3k-20k for 5k
 
 
 @dataclass
@@ -130,42 +141,83 @@ class PartialShape:
     kind: str
 
 
+def build_pool(meshes, names, variants: int, seed: int, stream: int, make, on_done=None,
+               shard: tuple[int, int] | None = None) -> list:
+    """[[make(mesh, name, v, rng)] for v in range(variants)] for each training mesh and its
+    name, rng a Generator seeded by (seed, stream, the shape's name, v), so a shape's pool
+    shapes do not depend on the other shapes. on_done(done, total) after each one.
+    shard (rank, world): only make the ones of index % world == rank (the processes of a run
+    share the work of filling the cache, then all read the whole pool); returns []."""
+    pool, total = [], len(meshes) * variants
+    for m, (mesh, name) in enumerate(zip(meshes, names)):
+        made = []
+        for v in range(variants):
+            if shard is not None and (m * variants + v) % shard[1] != shard[0]:
+                continue
+            made.append(make(mesh, name, v, np.random.default_rng([seed, stream, zlib.crc32(name.encode()), v])))
+            if on_done:
+                on_done(m * variants + v + 1, total)
+        pool.append(made)
+    return [] if shard is not None else pool
+
+
 def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
                  on_done=None, shard: tuple[int, int] | None = None, min_area: float | None = None) -> list:
-    """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name: even
-    variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape), each from its
-    own Generator seeded by (seed, the shape's name, the variant), so a shape's parts do not
-    depend on the other shapes; their spectra go through the cache (keyed by content), so a
-    later run with the same seed reads them back. on_done(done, total) after each part.
-    shard (rank, world): only fill the cache with the parts of index % world == rank (the
-    processes of a run share the work, then all read the whole pool); returns [].
-    min_area: the smallest share of its shape's area a part keeps (partial_shapes.partial_shape)."""
+    """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name
+    (build_pool): even variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape);
+    their spectra go through the cache (keyed by content), so a later run with the same seed
+    reads them back. min_area: the smallest share of its shape's area a part keeps."""
     from ..io.mesh import validate
     from ..matching.partial import mesh_area
     from ..spectral.cache import SpectralCache
     from .partial_shapes import partial_shape
 
-    cache, pool, total = SpectralCache(cache_dir), [], len(meshes) * variants
-    for mesh, name in zip(meshes, names):
-        full, parts = mesh_area(mesh), []
-        for v in range(variants):
-            if shard is not None and (len(pool) * variants + v) % shard[1] != shard[0]:
-                continue
-            rng = np.random.default_rng([seed, POOL_STREAM, zlib.crc32(name.encode()), v])
-            try:
-                kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v, min_area)
-            except InputError as exc:
-                raise InputError(f"{name}: {exc}") from None
-            part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
-            ratio = mesh_area(part) / full
-            spectrum = cache.get(part, k)
-            if shard is None:
-                ops = ShapeOps.from_shape(spectrum, device).at_area(min(ratio, 1.0))  # at the full scale
-                parts.append(PartialShape(ops, partial_diag(k, ratio).to(device), ratio, kind))
-            if on_done:
-                on_done(len(pool) * variants + v + 1, total)
-        pool.append(parts)
-    return [] if shard is not None else pool
+    cache = SpectralCache(cache_dir)
+
+    def make(mesh, name, v, rng):
+        try:
+            kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v, min_area)
+        except InputError as exc:
+            raise InputError(f"{name}: {exc}") from None
+        part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
+        ratio = mesh_area(part) / mesh_area(mesh)
+        spectrum = cache.get(part, k)
+        if shard is None:
+            ops = ShapeOps.from_shape(spectrum, device).at_area(min(ratio, 1.0))  # at the full scale
+            return PartialShape(ops, partial_diag(k, ratio).to(device), ratio, kind)
+
+    return build_pool(meshes, names, variants, seed, POOL_STREAM, make, on_done, shard)
+
+
+@dataclass
+class RemadeShape:
+    """A shape of the remeshed pool: ops of a remeshing of a training shape (a whole shape at
+    unit area, like it), way as geometry.remesh.remade names it, n_vertices its vertex count."""
+
+    ops: ShapeOps
+    way: str
+    n_vertices: int
+
+
+def remesh_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
+                on_done=None, shard: tuple[int, int] | None = None) -> list:
+    """[[RemadeShape] * variants] for each training mesh (validated Mesh) and its name
+    (build_pool): each a geometry.remesh.remade of the shape with REMESH_RANGE x its vertex
+    count (at least 1.05 (k + 1)), through the spectral stage of whole shapes and its cache
+    (spectral.preprocess.load_shape)."""
+    from ..geometry.remesh import remade
+
+    def make(mesh, name, v, rng):
+        targets = np.maximum(REMESH_RANGE * mesh.n_vertices, 1.05 * (k + 1))
+        try:
+            verts, faces, way = remade(mesh.vertices, mesh.faces, rng, targets)
+        except InputError as exc:
+            raise InputError(f"{name}: {exc}") from None
+        made, spectrum, _ = load_shape((verts, faces), k, cache_dir, name=f"{name} ({way} {v})")
+        if shard is None:
+            return RemadeShape(ShapeOps.from_shape(spectrum, device), way, made.n_vertices)
+
+    return build_pool(meshes, names, variants, seed, REMESH_POOL_STREAM, make, on_done, shard)
 
 
 def _lr_lambda(cfg: TrainConfig):
@@ -249,16 +301,24 @@ class Trainer:
             mesh, shape, _ = load_shape(f, cfg.k, cache_dir)
             meshes.append(mesh)
             self.ops.append(ShapeOps.from_shape(shape, self.device))
-        self.pool = []  # partial shapes of each training shape (module docstring)
+        self.pool, self.remade = [], []  # partial shapes and remeshed copies of each training shape
+        progress = self._pool_progress(on_pool)
+        if cfg.partial > 0 or cfg.remesh > 0:
+            self._fill_pool_cache(meshes, cache_dir, progress)
         if cfg.partial > 0:
-            self._fill_pool_cache(meshes, cache_dir, on_pool)
             self.pool = partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir,
-                                     self.device, on_pool, min_area=cfg.partial_min_area)
+                                     self.device, progress[0], min_area=cfg.partial_min_area)
             self.log(self._pool_summary())
+        if cfg.remesh > 0:
+            self.remade = remesh_pool(meshes, self.names, cfg.k, cfg.remesh_variants, cfg.seed, cache_dir,
+                                      self.device, progress[1])
+            self.log(self._remade_summary())
         torch.manual_seed(cfg.seed)  # before the model: its initial weights depend on the seed only
         self.model = FMatchModel(input_type=cfg.input_type, **cfg.model).to(self.device)
-        if uses_pose(self.model):  # each training shape, and each part, in its upright principal-axis frame
+        if uses_pose(self.model):  # each training shape, remeshed copy and part in its upright principal-axis frame
             self.ops = [posed(o, training_frame(o.xyz, o.mass)) for o in self.ops]
+            for r in (r for copies in self.remade for r in copies):
+                r.ops = posed(r.ops, training_frame(r.ops.xyz, r.ops.mass))
             for p in (p for parts in self.pool for p in parts):
                 p.ops = posed(p.ops, training_frame(p.ops.xyz, p.ops.mass, any_up=True))
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
@@ -266,6 +326,7 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)  # the pair stream
         self.gen = torch.Generator().manual_seed(cfg.seed)  # the vertex samples
         self.partial_rng = np.random.default_rng([cfg.seed, PARTIAL_STREAM])  # which steps take a part
+        self.remesh_rng = np.random.default_rng([cfg.seed, REMESH_STREAM])  # which steps take a remeshed copy
         self.step = 0
         self.elapsed = 0.0
         self.stop = []  # signals received; the run ends after the current step
@@ -299,7 +360,9 @@ class Trainer:
             self.rng.bit_generator.state = json.loads(st["numpy_rng"])
             if self.cfg.partial > 0:
                 self.partial_rng.bit_generator.state = json.loads(st["partial_rng"])
-            self._check_partial_options(obj["config"].get("train", {}))
+            if self.cfg.remesh > 0:
+                self.remesh_rng.bit_generator.state = json.loads(st["remesh_rng"])
+            self._check_pool_options(obj["config"].get("train", {}))
             self._set_rank_state(st)
             self.step = int(st["step"])
             self.elapsed = float(st["elapsed"])
@@ -312,17 +375,33 @@ class Trainer:
                                   "with other training options?") from None
         self.log(f"resumed from {self.out} at step {self.step}")
 
-    def _fill_pool_cache(self, meshes, cache_dir, on_pool):
-        """Compute the partial pool's spectra ahead of partial_pool (a no-op in one process)."""
+    def _fill_pool_cache(self, meshes, cache_dir, on_done):
+        """Compute the pools' spectra ahead of partial_pool and remesh_pool (a no-op in one
+        process); on_done: the two pools' progress callbacks (_pool_progress)."""
 
-    def _check_partial_options(self, saved: dict):
-        was = (float(saved.get("partial", 0.0)), int(saved.get("partial_variants", self.cfg.partial_variants)),
-               saved.get("partial_min_area"))
-        now = (self.cfg.partial, self.cfg.partial_variants, self.cfg.partial_min_area)
-        if was != now:
-            area = lambda a: "" if a is None else f" --partial-min-area {a:g}"
-            warnings.warn(f"{self.out} was trained with --partial {was[0]:g} --partial-variants {was[1]}{area(was[2])}; "
-                          f"it continues with --partial {now[0]:g} --partial-variants {now[1]}{area(now[2])}")
+    def _pool_progress(self, on_pool):
+        """(partial, remeshed) progress callbacks that report both pools to on_pool(done, total)
+        as one count, the partial shapes first; (None, None) without on_pool."""
+        if on_pool is None:
+            return None, None
+        cfg = self.cfg
+        parts = len(self.names) * cfg.partial_variants if cfg.partial > 0 else 0
+        total = parts + (len(self.names) * cfg.remesh_variants if cfg.remesh > 0 else 0)
+        return (lambda done, _: on_pool(done, total)), (lambda done, _: on_pool(parts + done, total))
+
+    def _check_pool_options(self, saved: dict):
+        """Warn when the checkpoint was trained with other partial or remeshing options."""
+        cfg = self.cfg
+        area = lambda a: "" if a is None else f" --partial-min-area {a:g}"
+        options = lambda p, pv, a, r, rv: (f"--partial {p:g} --partial-variants {pv}{area(a)}",
+                                           f"--remesh {r:g} --remesh-variants {rv}")
+        was = options(float(saved.get("partial", 0.0)), int(saved.get("partial_variants", cfg.partial_variants)),
+                      saved.get("partial_min_area"), float(saved.get("remesh", 0.0)),
+                      int(saved.get("remesh_variants", cfg.remesh_variants)))
+        now = options(cfg.partial, cfg.partial_variants, cfg.partial_min_area, cfg.remesh, cfg.remesh_variants)
+        for w, n in zip(was, now):
+            if w != n:
+                warnings.warn(f"{self.out} was trained with {w}; it continues with {n}")
 
     def _pool_summary(self) -> str:
         parts = [p for ps in self.pool for p in ps]
@@ -330,6 +409,14 @@ class Trainer:
         cuts = sum(p.kind == "cut" for p in parts)
         return (f"partial shapes: {len(parts)} in the pool ({cuts} plane cuts, {len(parts) - cuts} with holes, "
                 f"{min(ratios) * 100:.0f}-{max(ratios):.0%} of the area) for {self.cfg.partial:.0%} of the pairs")
+
+    def _remade_summary(self) -> str:
+        copies = [r for rs in self.remade for r in rs]
+        ways = {w: sum(r.way == w for r in copies) for w in dict.fromkeys(r.way for r in copies)}
+        counts = [r.n_vertices for r in copies]
+        share = self.cfg.remesh * (1 - self.cfg.partial)
+        return (f"remeshed shapes: {len(copies)} in the pool ({', '.join(f'{w} {n}' for w, n in ways.items())}; "
+                f"{min(counts)}-{max(counts)} vertices) for {share:.0%} of the pairs")
 
     @property
     def best_path(self) -> str:
@@ -356,6 +443,8 @@ class Trainer:
                   elapsed=self.elapsed, **self._rank_state())
         if self.cfg.partial > 0:
             st["partial_rng"] = json.dumps(self.partial_rng.bit_generator.state)
+        if self.cfg.remesh > 0:
+            st["remesh_rng"] = json.dumps(self.remesh_rng.bit_generator.state)
         return st
 
     def save(self, path: str | None = None):
@@ -366,7 +455,8 @@ class Trainer:
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
                                 partial=self.cfg.partial, partial_variants=self.cfg.partial_variants,
-                                partial_min_area=self.cfg.partial_min_area, wall_seconds=round(self.elapsed, 1),
+                                partial_min_area=self.cfg.partial_min_area, remesh=self.cfg.remesh,
+                                remesh_variants=self.cfg.remesh_variants, wall_seconds=round(self.elapsed, 1),
                                 validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
 
@@ -375,14 +465,17 @@ class Trainer:
         i, j = self.rng.choice(len(self.ops), size=2, replace=False)
         return int(i), int(j)
 
-    def _draw(self) -> tuple[int, int, int | None]:
-        """(i, j, v): the next pair from the pair stream and, with probability cfg.partial (the
-        partial stream, drawn from only when cfg.partial > 0), the pool shape v of j that takes
-        Y's place; v None: Y is the full shape j."""
+    def _draw(self) -> tuple[int, int, tuple[str, int] | None]:
+        """(i, j, y): the next pair from the pair stream and what takes Y's place: with
+        probability cfg.partial (the partial stream) ('partial', v), the part v of j; else with
+        probability cfg.remesh (the remeshing stream) ('remesh', v), the remeshed copy v of j;
+        else None, the shape j. A stream is drawn from only when its probability is > 0."""
         i, j = self._pair()
-        if self.cfg.partial <= 0 or self.partial_rng.random() >= self.cfg.partial:
-            return i, j, None
-        return i, j, int(self.partial_rng.integers(len(self.pool[j])))
+        if self.cfg.partial > 0 and self.partial_rng.random() < self.cfg.partial:
+            return i, j, ("partial", int(self.partial_rng.integers(len(self.pool[j]))))
+        if self.cfg.remesh > 0 and self.remesh_rng.random() < self.cfg.remesh:
+            return i, j, ("remesh", int(self.remesh_rng.integers(len(self.remade[j]))))
+        return i, j, None
 
     def _loss(self, ops_x, ops_y, augment, partial_y=None):
         return pair_step_loss(self.model, ops_x, ops_y, self.cfg.sample, self.gen, self.cfg.weights,
@@ -393,17 +486,22 @@ class Trainer:
         return bool(self.stop), save_due
 
     def train_step(self) -> dict:
-        i, j, v = self._draw()
+        i, j, y = self._draw()
         self.model.train()
         augment = self.cfg.augment and self.cfg.input_type == "xyz"
-        if v is None:
+        if y is None:
             loss, terms = self._loss(self.ops[i], self.ops[j], augment)
-        else:  # X the full shape i, Y a part of shape j
-            part = self.pool[j][v]
+        elif y[0] == "partial":  # X the full shape i, Y a part of shape j
+            part = self.pool[j][y[1]]
             loss, terms = self._loss(self.ops[i], part.ops, augment, part.diag)
+        else:  # X the shape i, Y a remeshing of shape j
+            loss, terms = self._loss(self.ops[i], self.remade[j][y[1]].ops, augment)
         if not torch.isfinite(loss):
-            y = self.names[j] if v is None else f"{self.names[j]} ({self.pool[j][v].kind} {v})"
-            raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {y})")
+            name = self.names[j]
+            if y is not None:
+                kind = self.pool[j][y[1]].kind if y[0] == "partial" else self.remade[j][y[1]].way
+                name += f" ({kind} {y[1]})"
+            raise FmatchError(f"non-finite loss at step {self.step} (pair {self.names[i]}, {name})")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
