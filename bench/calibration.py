@@ -112,6 +112,12 @@ def build_pairs(data, kinds, per_kind, ways, flips=10) -> list:
     return out
 
 
+def a_name(pair) -> str:
+    """The file name of the pair's A as matched: the original for plain, else its remade copy's."""
+    stem = os.path.splitext(os.path.basename(pair["a"]))[0]
+    return os.path.basename(pair["a"]) if pair["group"] == "plain" else f"{stem}_{pair['group']}.obj"
+
+
 def split_upper(v, f):
     """(v, f) with the faces whose centroid lies above the median height (y) split in four and
     each face with one split edge bisected (red-green: a face with two gets its third too), so
@@ -175,7 +181,7 @@ def remake(pair, folder, base_seed=0):
         v = TURN_SCALE * v @ rot.T + TURN_SHIFT
     elif way == "flip":
         v, f = v * [-1.0, 1.0, 1.0], np.asarray(f)[:, ::-1]
-    out = os.path.join(folder, f"{os.path.splitext(os.path.basename(a))[0]}_{way}.obj")
+    out = os.path.join(folder, a_name(pair))
     trimesh.Trimesh(v, f, process=False).export(out)
     with open(out, "rb") as fh:
         sha = hashlib.sha1(fh.read()).hexdigest()[:12]
@@ -238,6 +244,22 @@ def store(path, label, row):
     return results
 
 
+def distortions(mesh_a, mesh_b, p2p_ab, sources=(16, 48)) -> dict:
+    """The map's geodesic distortion (matching.anchors.distortion_of: graph distances from the
+    farthest points of A and their images), each shape scaled to unit area, per number of sources."""
+    from fmatch_cli.geometry.graphs import edge_graph
+    from fmatch_cli.matching.anchors import distortion_of
+
+    def graph(m):
+        v, f = _orig_verts(m), m.kept[m.faces]
+        area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+        v = v / np.sqrt(area)
+        return v, edge_graph(v, f)
+
+    (X_a, G_a), (_, G_b) = graph(mesh_a), graph(mesh_b)
+    return {f"distortion_{s}": round(distortion_of(X_a, G_a, G_b, s)(np.asarray(p2p_ab)), 5) for s in sources}
+
+
 def measure(args, pairs, row, out_path):
     import torch
 
@@ -249,7 +271,7 @@ def measure(args, pairs, row, out_path):
     warnings.simplefilter("ignore")
     cache = args.cache_dir or tempfile.mkdtemp(prefix="fmatch-cal-cache-")
     kw = dict(settings=settings_of(args.set)) if args.set else {}
-    matcher = Matcher("auto", cache_dir=cache, **kw)
+    matcher = Matcher("auto", tta=args.tta if args.tta == "auto" else int(args.tta), cache_dir=cache, **kw)
     work = tempfile.mkdtemp(prefix="fmatch-cal-")
     geo = {}
     for n, pair in enumerate(pairs):
@@ -264,10 +286,12 @@ def measure(args, pairs, row, out_path):
         err = float(geodesic_errors(None, None, res.p2p_ab, gt_a, gt_b, geo=geo[pair["b"]]).mean() * 100)
         rec = dict(group=pair["group"], kind=pair["kind"], a=os.path.basename(a_path), b=os.path.basename(pair["b"]),
                    model=res.info.get("model"), confidence=float(res.info["confidence"]), error=err,
+                   residuals=res.info.get("residuals"),
                    seconds=round(float(res.seconds["total"]), 3), tta_stop=res.info.get("tta_stop"),
                    tta_steps=res.info.get("tta_steps", 0), wall_seconds=round(wall, 3), n_a=int(len(res.p2p_ab)),
                    gt_offset=round(offset, 3), file_sha1=sha,
                    stages={k: round(float(s), 3) for k, s in res.seconds.items() if k != "total"})
+        rec.update(distortions(load_mesh(a_path), load_mesh(pair["b"]), res.p2p_ab))
         if gt_sym is not None:
             rec["error_sym"] = float(geodesic_errors(None, None, res.p2p_ab, gt_a, gt_sym, geo=geo[pair["b"]]).mean()
                                      * 100)
@@ -399,7 +423,9 @@ def main():
     ap.add_argument("--label", default="after", help="the results key")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a setting that differs from its default, as fmatch match --set (repeatable)")
+    ap.add_argument("--tta", default="auto", help="auto (the default rule) or a fixed number of steps of tta.scope")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="keep --label's pairs already in --out, match the rest")
     ap.add_argument("--max-pairs", type=int, default=10 ** 9, help="an evenly spaced subset, for a quick check")
     ap.add_argument("--cache-dir", default=None, help="spectral cache [default: a new empty folder]")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "calibration.json"))
@@ -423,10 +449,18 @@ def main():
     if "--cache-dir" in argv:
         i = argv.index("--cache-dir")
         argv = argv[:i] + argv[i + 2:]
-    row = dict(command="python bench/calibration.py " + " ".join(argv), src=SRC, code=code_of(SRC),
-               fmatch_cli=os.path.dirname(fmatch_cli.__file__), cpu=cpu_name(), settings=args.set,
-               started=time.strftime("%Y-%m-%d %H:%M:%S"), per_pair=[])
-    print(f"{len(pairs)} pairs, fmatch_cli from {row['fmatch_cli']} ({row['code']})", flush=True)
+    argv = [a for a in argv if a != "--resume"]
+    if "--src" in argv:  # no machine's paths in the record
+        argv[argv.index("--src") + 1] = "SRC"
+    row = dict(command="python bench/calibration.py " + " ".join(argv), code=code_of(SRC), cpu=cpu_name(),
+               settings=args.set, started=time.strftime("%Y-%m-%d %H:%M:%S"), per_pair=[])
+    if args.resume and os.path.exists(args.out):
+        with open(args.out) as fh:
+            row = json.load(fh).get(args.label, row)
+        done = {(r["group"], r["a"], r["b"]) for r in row["per_pair"]}
+        pairs = [p for p in pairs if (p["group"], a_name(p), os.path.basename(p["b"])) not in done]
+    print(f"{len(pairs)} pairs to match, fmatch_cli from {os.path.dirname(fmatch_cli.__file__)} ({row['code']})",
+          flush=True)
     results = measure(args, pairs, row, args.out)
     print(markdown(results, args.label))
 

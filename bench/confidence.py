@@ -26,7 +26,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "src"))
 
-from accuracy import dataset_pairs, git_commit, replace_section, run, subset  # noqa: E402
+from accuracy import dataset_pairs, git_commit, replace_section, run, spearman, subset  # noqa: E402
 from fmatch_cli.fmaps import confidence  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
 from fmatch_cli.settings import DEFAULTS  # noqa: E402
@@ -58,14 +58,19 @@ def faust_mixed(pairs, m):
 BAD_ERROR = 15.0  # a map this wrong must not be reported at 0.5 or more (docs/confidence.md)
 
 
+OFFSET_MODELS = ("smal", "zoomout")  # the models with an offset of their own (confidence.score)
+
+
 def fit(rows, l2: float = 1e-2, bad_weight: float = 1.0):
-    """Logistic regression of 'error < GOOD_ERROR' on the residual features, weights kept <= 0, with
-    a small L2 penalty on the standardised weights: (intercept, weights). bad_weight: the weight
-    of a map with error over BAD_ERROR against 1 for the others (a missed wrong map costs more
-    than a warned good one)."""
+    """Logistic regression of 'error < GOOD_ERROR' on the residual features, weights kept <= 0, and
+    an offset per model of OFFSET_MODELS (rows["model"]), with a small L2 penalty on the
+    standardised weights: (intercept, weights, offsets). bad_weight: the weight of a map with
+    error over BAD_ERROR against 1 for the others (a missed wrong map costs more than a warned
+    good one)."""
     from scipy.optimize import minimize
 
     X = np.array([confidence.features(r) for r in rows["residuals"]])
+    X = np.hstack([X, np.array([[m == o for o in OFFSET_MODELS] for m in rows["model"]], dtype=float)])
     err = np.array(rows["error"])
     y = (err < DEFAULTS.confidence.good_error).astype(float)
     c = np.where(err > BAD_ERROR, bad_weight, 1.0)
@@ -80,16 +85,50 @@ def fit(rows, l2: float = 1e-2, bad_weight: float = 1.0):
         return (c * (np.logaddexp(0, z) - y * z)).mean() + l2 * (w[1:] ** 2).sum(), \
             np.concatenate([[g.mean()], Z.T @ g / len(y) + 2 * l2 * w[1:]])
 
-    # weights <= 0: a larger residual never raises the confidence
-    bounds = [(None, None)] + [(None, 0.0)] * X.shape[1]
+    # residual weights <= 0: a larger residual never raises the confidence; offsets free
+    n = len(confidence.NAMES)
+    bounds = [(None, None)] + [(None, 0.0)] * n + [(None, None)] * len(OFFSET_MODELS)
     w = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B", bounds=bounds).x
     weights = w[1:] / sd
-    return float(w[0] - (mu * weights).sum()), weights
+    return float(w[0] - (mu * weights).sum()), weights[:n], dict(zip(OFFSET_MODELS, map(float, weights[n:])))
+
+
+def rule_counts(err, conf) -> str:
+    """The calibration rules on maps (err, conf): >= 0.8 -> error < 5; error > BAD_ERROR never >= 0.5."""
+    high, low = conf >= 0.8, conf < DEFAULTS.confidence.low
+    good = err < DEFAULTS.confidence.good_error
+    return (f"{len(err)} maps; at >= 0.8: {int(high.sum())}, error < 5 on {int((good & high).sum())}; "
+            f"error > {BAD_ERROR:g} at >= 0.5: {int(((err > BAD_ERROR) & ~low).sum())}; "
+            f"warned (< 0.5): good maps {int((low & good).sum())}, others {int((low & ~good).sum())}")
+
+
+def report_fit(rows, bad_weight: float):
+    """Fit on all rows and print the weights and the rules per source; then refit without each
+    other-source group in turn and print the rules on the groups left out (held out)."""
+    b, w, o = fit(rows, bad_weight=bad_weight)
+    print("confidence.intercept =", round(b, 3))
+    print("confidence.weights =", {n: round(float(x), 3) for n, x in zip(confidence.NAMES, w)})
+    print("confidence.offsets =", {n: round(x, 3) for n, x in o.items()})
+    conf = np.array([confidence.score(r, b, w, model=m, offsets=o) for r, m in zip(rows["residuals"], rows["model"])])
+    err, group = np.array(rows["error"]), np.array(rows["group"])
+    print("Spearman on the validation pairs with these weights:", spearman(list(conf), list(err)))
+    source = np.array([g.split(" ")[0] for g in group])
+    for name in sorted(set(source)):
+        print(f"{name} (fitted on): {rule_counts(err[source == name], conf[source == name])}")
+    print(f"all (fitted on): {rule_counts(err, conf)}")
+    held = np.full(len(err), np.nan)
+    for g in sorted(set(group[source == "other-source"])):
+        out = group == g
+        sub = {k: [v for v, x in zip(rows[k], out) if not x] for k in ("error", "residuals", "model")}
+        bg, wg, og = fit(sub, bad_weight=bad_weight)
+        held[out] = [confidence.score(r, bg, wg, model=m, offsets=og)
+                     for r, m, x in zip(rows["residuals"], rows["model"], out) if x]
+    sel = ~np.isnan(held)
+    if sel.any():
+        print(f"other-source, each group held out of the fit: {rule_counts(err[sel], held[sel])}")
 
 
 def main():
-    from accuracy import spearman
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data")))
     ap.add_argument("--split", choices=["val", "test"], required=True)
@@ -144,32 +183,20 @@ def main():
         print(f"{group}: {r['pairs']} pairs, mean error {np.mean(r['per_pair']):.2f}, "
               f"Spearman(confidence, error) {r['spearman']}", flush=True)
     if args.split == "val":
-        rows = {"error": [], "residuals": []}
-        source = []
-        for g in results.values():
+        rows = {"error": [], "residuals": [], "group": [], "model": []}
+        for name, g in results.items():
             rows["error"] += g["error"]
             rows["residuals"] += g["residuals"]
-            source += ["training pairs"] * len(g["error"])
+            rows["group"] += [f"training pairs {name}"] * len(g["error"])
+            rows["model"] += [g["model"]] * len(g["error"])
         if args.calibration:
             with open(args.calibration) as fh:
                 cal = [r for r in json.load(fh)["after"]["per_pair"] if r["group"] != "flip"]
             rows["error"] += [r["error"] for r in cal]
             rows["residuals"] += [r["residuals"] for r in cal]
-            source += ["other-source pairs"] * len(cal)
-        b, w = fit(rows, bad_weight=args.bad_weight)
-        print("confidence.intercept =", round(b, 3))
-        print("confidence.weights =", {n: round(float(x), 3) for n, x in zip(confidence.NAMES, w)})
-        conf = np.array([confidence.score(r, b, w) for r in rows["residuals"]])
-        print("Spearman on the validation pairs with these weights:", spearman(list(conf), rows["error"]))
-        err, source = np.array(rows["error"]), np.array(source)
-        for name in sorted(set(source)) + ["all"]:
-            sel = np.ones(len(err), bool) if name == "all" else source == name
-            high, low = sel & (conf >= 0.8), sel & (conf < DEFAULTS.confidence.low)
-            print(f"{name}: {int(sel.sum())} maps; at >= 0.8: {int(high.sum())}, error < 5 on "
-                  f"{int((err[high] < DEFAULTS.confidence.good_error).sum())}; error > {BAD_ERROR:g} at >= 0.5: "
-                  f"{int((sel & (err > BAD_ERROR) & ~low).sum())}; warned (< 0.5): good maps "
-                  f"{int((low & (err < DEFAULTS.confidence.good_error)).sum())}, "
-                  f"others {int((low & (err >= DEFAULTS.confidence.good_error)).sum())}")
+            rows["group"] += [f"other-source {r['kind']} {r['group']}" for r in cal]
+            rows["model"] += [r["model"] for r in cal]
+        report_fit(rows, args.bad_weight)
         return
     if not args.no_markdown:
         replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Confidence", markdown(results))
@@ -198,8 +225,6 @@ def markdown(results) -> str:
         lines.append(f"| {r['dataset']} | {r['model']} | {r['tta']} | {r['pairs']} | {err.mean():.2f} | {sp} | "
                      f"{frac(good)} | {frac(~good)} |")
     if len(results) > 1:
-        from accuracy import spearman
-
         err = np.concatenate([r["error"] for r in results.values()])
         conf = np.concatenate([r["confidence"] for r in results.values()])
         good, warn = err < DEFAULTS.confidence.good_error, conf < DEFAULTS.confidence.low

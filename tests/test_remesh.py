@@ -6,7 +6,7 @@ import numpy as np
 import trimesh
 
 from fmatch_cli.errors import InputError
-from fmatch_cli.geometry import remesh
+from fmatch_cli.train import remesh
 from fmatch_cli.geometry.orientation import enclosed_volume
 from fmatch_cli.io.mesh import components, face_areas, unique_edges
 

@@ -12,7 +12,7 @@ these tags (docs/defaults.md and experiments/ have the tables):
                   pairs (docs/pose.md)
     [parts-val]   60 cut and holed parts of FAUST_r and SMAL_r training shapes matched to their own
                   shape turned, another pose and other shapes (bench/partial_val.py; docs/partial.md)
-    [conf-val]    the confidence model's fit (bench/confidence.py --split val; docs/confidence.md)
+    [conf-val]    the confidence model's fit (bench/confidence.py --split val --calibration ...; docs/confidence.md)
     [zoomout-val] bench/val_pairs/faust_zoomout.txt and faust_zoomout_check.txt: 10 and 60 FAUST_r
                   training pairs (docs/axiomatic.md)
     [boundary-val] 288 cut and holed parts of 20 FAUST_r and 16 SMAL_r training shapes (their longest
@@ -132,9 +132,11 @@ class ConfidenceSettings:
     low: float = 0.5               # `fmatch match` warns below this, and --tta auto adapts; [tta-val]
     good_error: float = 5.0        # the model's "good map": mean geodesic error x100 below this; [conf-val]
     k_ortho: int = 50              # eigenfunctions of the orthogonality residual; [conf-val]
-    intercept: float = -6.869      # the logistic model's intercept; [conf-val]
+    intercept: float = -10.617     # the logistic model's intercept; [conf-val]
     weights: dict = field(default_factory=lambda: dict(
-        orthogonality=-0.956, area=0.0, bijectivity=-0.445, orientation=-1.394))  # one per residual; [conf-val]
+        orthogonality=-1.811, area=-2.237, bijectivity=-0.304, orientation=-0.875))  # one per residual; [conf-val]
+    offsets: dict = field(default_factory=lambda: dict(
+        smal=2.809, zoomout=-1.243))  # added for the maps of these models (others: 0); [conf-val]
     floors: dict = field(default_factory=lambda: dict(
         orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3))  # log(residual + floor); [conf-val]
     typical: dict = field(default_factory=lambda: dict(

@@ -14,9 +14,10 @@ Residuals (each 0 for an isometry matched exactly, larger when the map is worse)
 - orientation: the share of A's area whose triangles land on B turned over (a left/right
   mirrored map is an isometry too, and only this residual sees it); None for point clouds.
 
-The score is a logistic model of the log residuals, fitted on validation pairs of training
-shapes (docs/confidence.md): the chance that the map's mean geodesic error is below
-settings.ConfidenceSettings.good_error (x100, unit area).
+The score is a logistic model of the log residuals with an offset per shipped model (the
+animal model's good maps have larger residuals than the human model's), fitted on validation
+pairs of training shapes and of shapes remade from them (docs/confidence.md): the chance that
+the map's mean geodesic error is below settings.ConfidenceSettings.good_error (x100, unit area).
 """
 from __future__ import annotations
 
@@ -93,20 +94,24 @@ def shape_residuals(shape_a, shape_b, p2p_ab, p2p_ba=None) -> dict:
                      shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba)
 
 
-def score(res: dict, intercept: float | None = None, weights=None, cfg: ConfidenceSettings = _S) -> float:
+def score(res: dict, intercept: float | None = None, weights=None, cfg: ConfidenceSettings = _S,
+          model: str | None = None, offsets: dict | None = None) -> float:
     """Confidence in [0, 1] from residuals (the logistic model of cfg; weights, in NAMES' order,
-    and intercept replace its fit where given)."""
+    intercept and offsets replace its fit where given). model: the shipped model's name, or
+    "zoomout", whose offset (cfg.offsets) is added; any other model takes none."""
     w = np.array([cfg.weights[n] for n in NAMES] if weights is None else weights, dtype=np.float64)
-    z = (cfg.intercept if intercept is None else intercept) + float(features(res, cfg) @ w)
+    offset = (cfg.offsets if offsets is None else offsets).get(model, 0.0)
+    z = (cfg.intercept if intercept is None else intercept) + offset + float(features(res, cfg) @ w)
     return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
 
 
-def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None, cfg: ConfidenceSettings = _S) -> dict:
+def map_confidence(shape_a, shape_b, p2p_ab, p2p_ba=None, cfg: ConfidenceSettings = _S,
+                   model: str | None = None) -> dict:
     """info entries for the map p2p_ab (cleaned vertices; p2p_ba when computed) between two
-    spectral.SpectralShape: confidence in [0, 1] and the raw residuals."""
+    spectral.SpectralShape made by `model` (score): confidence in [0, 1] and the raw residuals."""
     res = residuals(shape_a.vertices, shape_a.faces, shape_a.mass, shape_a.evecs, shape_b.vertices,
                     shape_b.faces, shape_b.mass, shape_b.evecs, p2p_ab, p2p_ba, k_ortho=cfg.k_ortho)
-    return dict(confidence=round(score(res, cfg=cfg), 4),
+    return dict(confidence=round(score(res, cfg=cfg, model=model), 4),
                 residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
 
 

@@ -350,10 +350,11 @@ def reverse_map(state: PairState, m: Matcher) -> PairState:
 
 
 def confidence(state: PairState, m: Matcher) -> PairState:
-    """The map's confidence and residuals (confidence.py)."""
+    """The map's confidence and residuals (confidence.py), with the offset of the model that made it."""
     p2p_ba = None if state.p2p_ba is None else state.p2p_ba.cpu().numpy()
+    made_by = "zoomout" if m.method == "zoomout" else state.model_name
     state.confident = map_confidence(state.a.spectral, state.b.spectral, state.p2p_ab.cpu().numpy(), p2p_ba,
-                                     m.settings.confidence)
+                                     m.settings.confidence, model=made_by)
     return state
 
 

@@ -10,7 +10,7 @@ a full B (X = B, Y = A): C_xy, from the full shape's coefficients to the part's,
 C_xy^T C_xy = diag(1 on the first k * area ratio, 0 beyond), and bijectivity on that block only.
 
 Remeshed shapes (cfg.remesh > 0): a pool of cfg.remesh_variants remeshings of each training
-shape (geometry/remesh.py `remade`: decimated, anisotropic, subdivided, denser on one side or
+shape (train/remesh.py `remade`: decimated, anisotropic, subdivided, denser on one side or
 noisy, REMESH_RANGE x its vertex count) is made the same way, through the spectral stage of whole
 shapes. A step that does not take a part takes, with probability cfg.remesh (its own seeded
 stream), a random pool copy of j as Y: a whole shape like j with another discretisation, so the
@@ -192,7 +192,7 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
 @dataclass
 class RemadeShape:
     """A shape of the remeshed pool: ops of a remeshing of a training shape (a whole shape at
-    unit area, like it), way as geometry.remesh.remade names it, n_vertices its vertex count."""
+    unit area, like it), way as remesh.remade names it, n_vertices its vertex count."""
 
     ops: ShapeOps
     way: str
@@ -202,10 +202,10 @@ class RemadeShape:
 def remesh_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
                 on_done=None, shard: tuple[int, int] | None = None) -> list:
     """[[RemadeShape] * variants] for each training mesh (validated Mesh) and its name
-    (build_pool): each a geometry.remesh.remade of the shape with REMESH_RANGE x its vertex
+    (build_pool): each a remesh.remade of the shape with REMESH_RANGE x its vertex
     count (at least 1.05 (k + 1)), through the spectral stage of whole shapes and its cache
     (spectral.preprocess.load_shape)."""
-    from ..geometry.remesh import remade
+    from .remesh import remade
 
     def make(mesh, name, v, rng):
         targets = np.maximum(REMESH_RANGE * mesh.n_vertices, 1.05 * (k + 1))

@@ -166,7 +166,7 @@ def _checked(v0, f0, v, f, what):
     (v0, f0), closed where that is closed, with no zero-area face and no unreferenced vertex;
     else InputError."""
     from ..io.mesh import components, face_areas, unique_edges
-    from .orientation import enclosed_volume
+    from ..geometry.orientation import enclosed_volume
 
     v, f = np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
     n = len(v)
