@@ -149,19 +149,26 @@ class TestAdaptiveTTA(unittest.TestCase):
         with self.assertRaises(FmatchError):
             Matcher(self.model_path, tta="often")
 
-    def test_a_doubtful_map_adapts_the_last_block_and_a_confident_one_nothing(self):
-        def info(confident):  # select=False: the adapted map is written whatever its distortion
+    def test_a_doubtful_map_adapts_its_scope_and_a_confident_one_nothing(self):
+        def info(confident, models=("tiny",)):  # select=False: the adapted map is written whatever its distortion
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=7,
-                               confident=confident, select=False)
+                               doubtful_scope="head", doubtful_models=list(models), confident=confident,
+                               select=False)
             return Matcher(self.model_path, cache_dir=self.cache, settings=with_policy(policy)).match(
                 self.files[1], self.files[2]).info
         kept, doubted = info(0.0), info(1.01)  # every map is at least 0 and below 1.01 confident
         self.assertIn("tta_distortion_first", doubted)
         self.assertEqual((kept["tta_steps"], kept["tta_stop"]), (0, "confident"))
-        # the last block too, whatever the first loss, for exactly doubtful_steps steps
+        # doubtful_scope, whatever the first loss, for exactly doubtful_steps steps
         self.assertEqual((doubted["tta_scope"], doubted["tta_steps"], doubted["tta_stop"]), ("head", 7, "budget"))
         self.assertEqual(kept["tta_confidence_first"], doubted["tta_confidence_first"])
-        self.assertNotEqual(kept["confidence"], doubted["confidence"])  # the adapted map is the one kept
+        self.assertEqual(doubted["tta_kept"], "adapted")
+        # an adapted map reports the lower of the two maps' confidences
+        self.assertEqual(doubted["confidence"], min(doubted["tta_confidence_first"], doubted["tta_confidence_adapted"]))
+        # a model outside doubtful_models writes its doubtful map as it is
+        other = info(1.01, models=("faust",))
+        self.assertEqual((other["tta_steps"], other["tta_stop"]), (0, "doubtful"))
+        self.assertEqual(other["confidence"], other["tta_confidence_first"])
 
     def test_map_distortions_of_the_identity_and_of_a_shuffle(self):
         shape = self.shapes[1]
@@ -173,7 +180,7 @@ class TestAdaptiveTTA(unittest.TestCase):
     def test_a_doubtful_pair_keeps_the_map_of_lower_distortion(self):
         def info(distortions, select=True):
             policy = TTAPolicy(window=3, min_drop=0.01, max_steps=8, far_loss=math.inf, doubtful_steps=5,
-                               confident=1.01, select=select)
+                               doubtful_models=["tiny"], confident=1.01, select=select)
             with mock.patch("fmatch_cli.matching.pipeline.map_distortions", return_value=distortions):
                 return Matcher(self.model_path, cache_dir=self.cache, settings=with_policy(policy)).match(
                     self.files[1], self.files[2]).info
@@ -182,14 +189,14 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertEqual(trained["confidence"], trained["tta_confidence_first"])  # the first map was written
         self.assertEqual((adapted["tta_kept"], unselected["tta_kept"]), ("adapted", "adapted"))
         self.assertEqual(adapted["confidence"], unselected["confidence"])  # the adapted map, as without select
-        self.assertNotEqual(adapted["confidence"], trained["confidence"])
+        self.assertEqual(adapted["confidence"], min(adapted["tta_confidence_first"], adapted["tta_confidence_adapted"]))
         self.assertEqual((trained["tta_distortion_first"], trained["tta_distortion"]), (0.1, 0.2))
         self.assertEqual(trained["tta_steps"], 5)  # the steps were taken either way
 
     def test_cli_summary_says_the_trained_weights_map_was_kept(self):
         out = os.path.join(self.tmp.name, "kept.txt")
         args = ["match", self.files[0], self.files[0], "-o", out, "--model", self.model_path,
-                "--cache-dir", self.cache, "--set", "tta.doubtful_steps=3"]
+                "--cache-dir", self.cache, "--set", "tta.doubtful_steps=3", "--set", 'tta.doubtful_models=["tiny"]']
         with mock.patch("fmatch_cli.matching.pipeline.map_distortions", return_value=[0.1, 0.2]):
             r = CliRunner().invoke(cli, args)
         self.assertEqual(r.exit_code, 0, r.output)
@@ -204,14 +211,15 @@ class TestAdaptiveTTA(unittest.TestCase):
         self.assertEqual(r.returncode, 0, r.stderr)
         info = json.loads(r.stdout)
         # a sphere's map to itself is ambiguous (its symmetries), so the tiny model's is doubtful:
-        # by default written as it is, with the warning
+        # written as it is, with the warning (the model is not in tta.doubtful_models)
         self.assertLess(info["tta_confidence_first"], 0.5)
         self.assertEqual((info["tta"], info["tta_stop"], info["tta_steps"]), ("auto", "doubtful", 0))
         self.assertEqual(info["confidence"], info["tta_confidence_first"])
-        r = subprocess.run(base + ["--json", "--set", "tta.doubtful_steps=3"], capture_output=True, text=True)
+        r = subprocess.run(base + ["--json", "--set", "tta.doubtful_steps=3", "--set", 'tta.doubtful_models=["tiny"]'],
+                           capture_output=True, text=True)
         self.assertEqual(r.returncode, 0, r.stderr)
         info = json.loads(r.stdout)
-        self.assertEqual((info["tta"], info["tta_scope"], info["tta_steps"]), ("auto", "head", 3))
+        self.assertEqual((info["tta"], info["tta_scope"], info["tta_steps"]), ("auto", "all", 3))
         r = subprocess.run(base + ["--tta", "often"], capture_output=True, text=True)
         self.assertEqual(r.returncode, 2)
         self.assertIn("expected 'auto' or a number of steps", r.stderr)

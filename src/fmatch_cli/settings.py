@@ -71,9 +71,9 @@ class PoseSettings:
 @dataclass
 class TTASettings:
     """Test-time adaptation (docs/tta.md). `--tta auto`: a full pair's map of the trained weights
-    at least `confident` is kept; a less confident one is written as it is with a warning (the
-    default, doubtful_steps 0) or adapts far_scope for doubtful_steps steps and, with `select`,
-    the less distorted of the two maps is written. A part adapts where it is
+    at least `confident` is kept; a less confident one of a model in doubtful_models adapts
+    doubtful_scope for doubtful_steps steps and, with `select`, the less distorted of the two
+    maps is written; other models' doubtful maps are written as they are, with a warning. A part adapts where it is
     not placed on B. Without the confidence test (confident none) the first loss decides: below
     far_loss near_scope adapts up to max_steps, above it far_scope up to far_max_steps, each
     stopping where the loss stops falling (window, min_drop). `--tta N`: N steps of `scope`."""
@@ -89,7 +89,9 @@ class TTASettings:
     far_max_steps: int = 60        # step budget with far_scope; [tta-val]
     near_scope: str = "last"       # scope near training; [tta-val]
     confident: float | None = 0.5  # a full pair's map this confident is kept unadapted (none: no test); [tta-val]
-    doubtful_steps: int = 0        # far_scope steps after a map below `confident` (0: keep it, warn); [tta-val], [cost]
+    doubtful_steps: int = 15       # doubtful_scope steps after a map below `confident` (0: keep it, warn); [tta-val], [cost]
+    doubtful_scope: str = "all"    # the weights a doubtful map adapts; [tta-val]
+    doubtful_models: list = field(default_factory=lambda: ["faust"])  # adapt their doubtful maps; [tta-val], [cost]
     select: bool = True            # after a doubtful map keep the less distorted of the two; [tta-val]
 
 

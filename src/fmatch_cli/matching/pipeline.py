@@ -362,10 +362,13 @@ MAP_STAGES = (network_map, place_part, reverse_map, confidence)
 
 
 def adapt(state: PairState, m: Matcher) -> PairState:
-    """Where the TTA rule read the trained weights' map first: keep it where it is confident
-    (a full pair; a doubtful one too with tta.doubtful_steps 0) or placed (a part); else adapt the model (adaptive_tta), map again
-    (MAP_STAGES) and, for a full pair with tta.select, keep the less distorted of the two maps.
-    Then the info of the adaptation, the map options and the model's lambda and gamma."""
+    """Where the TTA rule read the trained weights' map first: keep it where it is confident (a
+    full pair), placed (a part), or doubtful but made by a model outside tta.doubtful_models
+    (its name, or a checkpoint's file stem; written with the warning); else adapt the model (adaptive_tta), map again (MAP_STAGES) and,
+    for a full pair with tta.select, keep the less distorted of the two maps. An adapted full
+    pair reports the lower of the two maps' confidences: adaptation lowers the residuals it is
+    trained on whether or not the map improves. Then the info of the adaptation, the map
+    options and the model's lambda and gamma."""
     t, info = m.settings.tta, state.info
     if state.test_first:
         if state.partial:
@@ -374,8 +377,9 @@ def adapt(state: PairState, m: Matcher) -> PairState:
         else:
             info["tta_confidence_first"] = state.confident["confidence"]
             keep, stop = state.confident["confidence"] >= t.confident, "confident"
-            if not keep and t.doubtful_steps == 0:  # a doubtful map is written as it is, and reported
-                keep, stop = True, "doubtful"
+            made_by = os.path.splitext(os.path.basename(str(state.model_name)))[0]  # a shipped name or a file's stem
+            if not keep and (t.doubtful_steps == 0 or made_by not in t.doubtful_models):
+                keep, stop = True, "doubtful"  # written as it is, with the warning
         state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop=stop)
         if not keep:
             trained, first = state.model, (state.p2p_ab, state.C_ba, state.p2p_ba, state.confident)
@@ -392,8 +396,13 @@ def adapt(state: PairState, m: Matcher) -> PairState:
             keep_trained = t.select and not state.partial and d_first < d_adapted
             state.tta_info.update(tta_distortion_first=round(d_first, 4), tta_distortion=round(d_adapted, 4),
                                   tta_kept="trained" if keep_trained else "adapted")
+            if not state.partial:
+                state.tta_info["tta_confidence_adapted"] = state.confident["confidence"]
             if keep_trained:
                 (state.p2p_ab, state.C_ba, state.p2p_ba, state.confident), state.model = first, trained
+            elif not state.partial:
+                state.confident = dict(state.confident, confidence=min(state.confident["confidence"],
+                                                                       first[3]["confidence"]))
     info.update(tta="auto" if m.tta == "auto" else "fixed", **state.tta_info,
                 **{k: state.map_opts[k] for k in REPORTED_OPTIONS}, **state.model.learned())
     return state

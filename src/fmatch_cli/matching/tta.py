@@ -56,16 +56,18 @@ def adaptive_tta(model, ops_a, ops_b, policy: TTASettings = DEFAULTS.tta, seed: 
     steps; policy.sample vertices per shape, Adam at policy.lr. info: tta_steps, tta_scope, tta_stop ("plateau" or "budget"),
     tta_loss_first, tta_loss_last (the sampled loss of the first and the last step).
     doubtful: the trained weights' map was below policy.confident, so the pair adapts
-    far_scope for policy.doubtful_steps steps, whatever its first loss and without the plateau
-    test."""
+    doubtful_scope for policy.doubtful_steps steps, whatever its first loss and without the
+    plateau test."""
     tuned = copy.deepcopy(model).train()
     gen = torch.Generator().manual_seed(seed)
     sample, lr = policy.sample, policy.lr
     stage = TTAStage(tuned, ops_a, ops_b, "last", sample, lr, gen, partial_a)
     losses = [stage.step()]
     scope, budget = policy.near_scope, policy.max_steps
-    if doubtful or losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
-        scope, budget = policy.far_scope, policy.doubtful_steps if doubtful else policy.far_max_steps
+    if doubtful:
+        scope, budget = policy.doubtful_scope, policy.doubtful_steps
+    elif losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
+        scope, budget = policy.far_scope, policy.far_max_steps
     if scope != "last":
         stage = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, gen, partial_a)
     stop = "budget"
