@@ -395,7 +395,7 @@ def markdown(results, only=None) -> str:
         cal = calibrated(rows)
         secs = [r["seconds"] for r in rows]
         out += [f"### {label}", "", f"    {row['command']}", "",
-                f"Code {row['code']} ({row['src']}), {row['cpu']}, settings {row['settings'] or 'default'}; "
+                f"Code {row['code']}, {row['cpu']}, settings {row['settings'] or 'default'}; "
                 f"{len(rows)} pairs, seconds per pair median {np.median(secs):.1f}, max {max(secs):.1f}.", "",
                 f"Calibration ({len(cal)} pairs: every group but flip):", ""]
         out += calibration_table(cal) + [""] + rule_checks(cal) + [""]

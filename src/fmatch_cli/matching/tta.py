@@ -61,14 +61,16 @@ def adaptive_tta(model, ops_a, ops_b, policy: TTASettings = DEFAULTS.tta, seed: 
     tuned = copy.deepcopy(model).train()
     gen = torch.Generator().manual_seed(seed)
     sample, lr = policy.sample, policy.lr
-    stage = TTAStage(tuned, ops_a, ops_b, "last", sample, lr, gen, partial_a)
+    # a doubtful map adapts its scope from the first step (as --tta N does); else the first
+    # step's loss, of the last layer, picks the scope of the rest
+    stage = TTAStage(tuned, ops_a, ops_b, policy.doubtful_scope if doubtful else "last", sample, lr, gen, partial_a)
     losses = [stage.step()]
     scope, budget = policy.near_scope, policy.max_steps
     if doubtful:
         scope, budget = policy.doubtful_scope, policy.doubtful_steps
     elif losses[0] > policy.far_loss:  # far from training: adapt the last block too, from here on
         scope, budget = policy.far_scope, policy.far_max_steps
-    if scope != "last":
+    if scope != "last" and not doubtful:
         stage = TTAStage(tuned, ops_a, ops_b, scope, sample, lr, gen, partial_a)
     stop = "budget"
     while len(losses) < budget:
