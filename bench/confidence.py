@@ -126,6 +126,27 @@ def report_fit(rows, bad_weight: float):
     sel = ~np.isnan(held)
     if sel.any():
         print(f"other-source, each group held out of the fit: {rule_counts(err[sel], held[sel])}")
+    print(fit_table(group, err, conf, held))
+
+
+def fit_table(group, err, conf, held) -> str:
+    """Markdown: per validation group the maps, their mean error, the warned good and bad maps
+    and those at >= 0.8 with the fitted weights (held out of the fit where `held` is a number)."""
+    good, low = err < DEFAULTS.confidence.good_error, DEFAULTS.confidence.low
+    lines = ["| validation group | maps | mean error | error < 5 | warned: good maps | warned: others | "
+             ">= 0.8 (error < 5) | the same, group held out of the fit |", "|---|---|---|---|---|---|---|---|"]
+    for g in list(dict.fromkeys(group)) + ["all"]:
+        s = np.ones(len(err), bool) if g == "all" else group == g
+        c, h, ok = conf[s], held[s], ~np.isnan(held[s])
+        gh = good[s][ok]
+        out = "-" if not ok.any() else \
+            f"warned {int((h[ok][gh] < low).sum())} / {int(gh.sum())}, {int((h[ok] >= 0.8).sum())} " \
+            f"({int(((h[ok] >= 0.8) & gh).sum())})"
+        lines.append(f"| {g} | {int(s.sum())} | {err[s].mean():.2f} | {int(good[s].sum())} | "
+                     f"{int((c[good[s]] < low).sum())} / {int(good[s].sum())} | "
+                     f"{int((c[~good[s]] < low).sum())} / {int((~good[s]).sum())} | "
+                     f"{int((c >= 0.8).sum())} ({int(((c >= 0.8) & good[s]).sum())}) | {out} |")
+    return "\n".join(lines)
 
 
 def main():
@@ -137,8 +158,10 @@ def main():
     ap.add_argument("--groups", default=",".join(f"{d}:{m}" for d, m in GROUPS))
     ap.add_argument("--fit-only", action="store_true", help="val: refit from confidence_val.json")
     ap.add_argument("--calibration", default=None, metavar="JSON",
-                    help="val: fit on the other-source pairs of bench/calibration.py too (its 'after' rows but "
-                         "the flip group, with residuals)")
+                    help="val: fit on the other-source pairs of bench/calibration.py too (but the flip group)")
+    ap.add_argument("--calibration-label", default="trained",
+                    help="val: the label of --calibration's rows (trained: the trained weights' maps, which "
+                         "decide whether a pair adapts)")
     ap.add_argument("--bad-weight", type=float, default=1.0,
                     help="val: weight of a map with error over 15 in the fit (1: plain logistic regression)")
     ap.add_argument("--no-markdown", action="store_true")
@@ -191,7 +214,7 @@ def main():
             rows["model"] += [g["model"]] * len(g["error"])
         if args.calibration:
             with open(args.calibration) as fh:
-                cal = [r for r in json.load(fh)["after"]["per_pair"] if r["group"] != "flip"]
+                cal = [r for r in json.load(fh)[args.calibration_label]["per_pair"] if r["group"] != "flip"]
             rows["error"] += [r["error"] for r in cal]
             rows["residuals"] += [r["residuals"] for r in cal]
             rows["group"] += [f"other-source {r['kind']} {r['group']}" for r in cal]
