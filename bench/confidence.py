@@ -105,6 +105,9 @@ def rule_counts(err, conf) -> str:
 def report_fit(rows, bad_weight: float):
     """Fit on all rows and print the weights and the rules per source; then refit without each
     other-source group in turn and print the rules on the groups left out (held out)."""
+    shipped = np.array([confidence.score(r, model=m) for r, m in zip(rows["residuals"], rows["model"])])
+    print(f"the shipped weights (settings.ConfidenceSettings) on these maps: "
+          f"{rule_counts(np.array(rows['error']), shipped)}")
     b, w, o = fit(rows, bad_weight=bad_weight)
     print("confidence.intercept =", round(b, 3))
     print("confidence.weights =", {n: round(float(x), 3) for n, x in zip(confidence.NAMES, w)})
@@ -160,8 +163,8 @@ def main():
     ap.add_argument("--calibration", default=None, metavar="JSON",
                     help="val: fit on the other-source pairs of bench/calibration.py too (but the flip group)")
     ap.add_argument("--calibration-label", default="trained",
-                    help="val: the label of --calibration's rows (trained: the trained weights' maps, which "
-                         "decide whether a pair adapts)")
+                    help="val: the label of --calibration's rows (trained: the shipped models' trained weights' "
+                         "maps, which decide whether a pair adapts; trained_stage4: those the weights were fitted on)")
     ap.add_argument("--bad-weight", type=float, default=1.0,
                     help="val: weight of a map with error over 15 in the fit (1: plain logistic regression)")
     ap.add_argument("--no-markdown", action="store_true")

@@ -49,3 +49,11 @@ def test_missing_residuals_are_tolerated(humans):
                                  np.zeros((0, 3), int), b.mass, b.evecs, np.arange(len(a.vertices)))
     assert cloud["orientation"] is None
     assert 0.0 <= confidence.score(cloud) <= 1.0
+
+
+def test_the_model_offset_applies_to_its_model_only():
+    res = dict(orthogonality=0.3, area=0.3, bijectivity=0.01, orientation=0.03)
+    plain, animal = confidence.score(res), confidence.score(res, model="smal")
+    assert animal > plain  # the animal model's good maps have larger residuals
+    assert confidence.score(res, model="my_checkpoint") == plain == confidence.score(res, model="faust")
+    assert confidence.score(res, model="smal", offsets={}) == plain
