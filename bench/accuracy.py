@@ -59,6 +59,39 @@ def dataset_pairs(data, name):
     return out
 
 
+def remeshed_pairs(pairs, seed: int, folder: str) -> list:
+    """pairs with each A replaced by a remeshed copy (train.remesh.remade: decimated, anisotropic,
+    subdivided, denser on one side or noisy, 3k-20k vertices; one copy per shape, drawn from
+    (seed, the shape's file name)), written as folder/<stem>_remeshed.off with its ground truth:
+    for each template point the copy's vertex nearest to the original vertex (cKDTree)."""
+    import zlib
+
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from fmatch_cli.io.map_files import read_vertex_list
+    from fmatch_cli.train.remesh import remade
+
+    os.makedirs(folder, exist_ok=True)
+    made, out = {}, []
+    for a, b, ga, gb in pairs:
+        if a not in made:
+            mesh = trimesh.load(a, process=False)
+            v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
+            rng = np.random.default_rng([seed, zlib.crc32(os.path.basename(a).encode())])
+            v2, f2, way = remade(v, f, rng)
+            path = os.path.join(folder, os.path.splitext(os.path.basename(a))[0] + "_remeshed.off")
+            trimesh.Trimesh(v2, f2, process=False).export(path)
+            gt = cKDTree(v2).query(v[read_vertex_list(ga)])[1]
+            gt_path = path[:-4] + ".txt"
+            np.savetxt(gt_path, gt, fmt="%d")  # 0-based
+            made[a] = (path, gt_path, way, len(v2))
+        out.append((made[a][0], b, made[a][1], gb))
+    for a, (path, _, way, n) in made.items():
+        print(f"  {os.path.basename(a)} -> {os.path.basename(path)}: {way}, {n} vertices", flush=True)
+    return out
+
+
 def val_pairs(data, path):
     """[(path_a, path_b, gt_a, gt_b)] of a pairs file of shape names (bench/val_pairs/*.txt), looked
     up in FAUST_r or SMAL_r by the file name's first word."""
@@ -317,6 +350,9 @@ def main():
                          "its own row; --merge-parts joins the N rows into one")
     ap.add_argument("--merge-parts", action="store_true",
                     help="replace each complete set of 'part i/n' rows of accuracy.json by their merged row")
+    ap.add_argument("--remesh", type=int, default=None, metavar="SEED",
+                    help="faust/smal: match a remeshed copy of each A (remeshed_pairs, seeded) to the original B; "
+                         "rows go to DATASET_remeshed")
     ap.add_argument("--methods", default="network,tta,zoomout",
                     help="rows to (re)measure; other rows are kept from bench/results/accuracy.json")
     args = ap.parse_args()
@@ -365,6 +401,10 @@ def main():
     commit = git_commit()
     for ds in names:  # each measured row records its command and the commit it ran at
         pairs = subset(val_pairs(args.data, args.val) if args.val else dataset_pairs(args.data, ds), args.max_pairs)
+        if args.remesh is not None:
+            if not ds.startswith(("faust", "smal")):
+                sys.exit("--remesh: faust or smal only")
+            pairs = remeshed_pairs(pairs, args.remesh, os.path.join(cache, f"remeshed-{args.remesh}"))
         model = args.model or ("smal" if ds.startswith("smal") and os.path.exists(
             os.path.join(HERE, "..", "src", "fmatch_cli", "models", "smal.pt")) else "faust")
         settings, suffix = settings_of(args.set), f" ({', '.join(args.set)})" if args.set else ""
@@ -385,11 +425,11 @@ def main():
             sub, label = part_of(sub, label, args.zoomout_part)
             rows[label + suffix] = dict(run(Matcher(method="zoomout", cache_dir=cache, settings=settings), sub,
                                             "zoomout"), command=cmd, commit=commit)
-        if ds in PAPER and not args.val:
+        if ds in PAPER and not args.val and args.remesh is None:
             rows["paper (Cao et al. 3DV 2024)"] = {"quoted": PAPER[ds]}
-        if ds in PAPER_ZOOMOUT and not args.val:
+        if ds in PAPER_ZOOMOUT and not args.val and args.remesh is None:
             rows["paper's ZoomOut"] = {"quoted": PAPER_ZOOMOUT[ds]}
-        results = _store(res_path, ds, rows)
+        results = _store(res_path, ds + ("_remeshed" if args.remesh is not None else ""), rows)
     if not args.no_markdown:
         replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Accuracy", write_markdown(results))
     for ds, rows in results.items():
