@@ -1,7 +1,6 @@
 """The command line as a whole: help text for every option, the shared options only where a
 command uses them, train's defaults against the shipped models' recipe, and train's split."""
 import os
-import shutil
 
 import click
 import pytest
