@@ -68,6 +68,22 @@ class TestTraining(unittest.TestCase):
         self.assertIn("lambda_", cfg["learned"])
         self.assertNotEqual(cfg["learned"]["lambda_"], 100.0)  # lambda is learned
 
+    def _whole_and_resumed(self, cfg, a, b):
+        """(checkpoint a, checkpoint b): cfg() trained to its end into a, and into b interrupted by
+        a real SIGINT after step 3 and resumed from there to its end."""
+        Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None).run()
+
+        def interrupt(step, stats):
+            if step == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        with self.assertRaises(KeyboardInterrupt):
+            Trainer(self.files, cfg(), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
+        resumed = Trainer(self.files, cfg(), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
+        self.assertEqual(resumed.step, 3)
+        resumed.run()
+        return read_checkpoint(a), read_checkpoint(b)
+
     def test_resume_reproduces_the_uninterrupted_run(self):
         a = os.path.join(self.tmp.name, "a.pt")
         b = os.path.join(self.tmp.name, "b.pt")
@@ -157,20 +173,7 @@ class TestTraining(unittest.TestCase):
 
     def test_resume_with_partial_shapes_reproduces_the_uninterrupted_run(self):
         cfg = lambda: small_cfg(6, partial=0.5, partial_variants=2)
-        a = os.path.join(self.tmp.name, "pa.pt")
-        b = os.path.join(self.tmp.name, "pb.pt")
-        Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None).run()
-
-        def interrupt(step, stats):
-            if step == 3:
-                os.kill(os.getpid(), signal.SIGINT)
-
-        with self.assertRaises(KeyboardInterrupt):
-            Trainer(self.files, cfg(), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
-        resumed = Trainer(self.files, cfg(), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
-        self.assertEqual(resumed.step, 3)
-        resumed.run()
-        sa, sb = read_checkpoint(a), read_checkpoint(b)
+        sa, sb = self._whole_and_resumed(cfg, *(os.path.join(self.tmp.name, n) for n in ("pa.pt", "pb.pt")))
         self.assertEqual(sa["train_state"]["partial_rng"], sb["train_state"]["partial_rng"])
         for name in sa["model"]:
             self.assertTrue(torch.equal(sa["model"][name], sb["model"][name]), name)
@@ -233,18 +236,7 @@ class TestTraining(unittest.TestCase):
         first = Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None)
         draws = [first._draw() for _ in range(6)]
         self.assertEqual({None if y is None else y[0] for _, _, y in draws}, {None, "partial", "remesh"})
-        Trainer(self.files, cfg(), a, cache_dir=self.cache, log=lambda *x: None).run()
-
-        def interrupt(step, stats):
-            if step == 3:
-                os.kill(os.getpid(), signal.SIGINT)
-
-        with self.assertRaises(KeyboardInterrupt):
-            Trainer(self.files, cfg(), b, cache_dir=self.cache, on_step=interrupt, log=lambda *x: None).run()
-        resumed = Trainer(self.files, cfg(), b, cache_dir=self.cache, resume=True, log=lambda *x: None)
-        self.assertEqual(resumed.step, 3)
-        resumed.run()
-        sa, sb = read_checkpoint(a), read_checkpoint(b)
+        sa, sb = self._whole_and_resumed(cfg, a, b)
         self.assertEqual(sa["train_state"]["remesh_rng"], sb["train_state"]["remesh_rng"])
         for name in sa["model"]:
             self.assertTrue(torch.equal(sa["model"][name], sb["model"][name]), name)

@@ -580,6 +580,16 @@ def read_gltf(path):
 # ----------------------------------------------------------------------------- validation
 
 
+def triangle_arrays(verts, faces, needs: str):
+    """(verts (n, 3) float64, faces (m, 3) int64) of array-likes; InputError(needs) where there
+    are no faces (a point cloud)."""
+    verts = np.asarray(verts, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        raise InputError(needs)
+    return verts, faces
+
+
 def face_areas(v, f) -> np.ndarray:
     """(m,) area of each triangle of vertices v (n, 3) and faces f (m, 3)."""
     v, f = np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)

@@ -79,11 +79,9 @@ def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None
 
 
 def _arrays(verts, faces):
-    verts = np.asarray(verts, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if len(faces) == 0:
-        raise InputError("partial shapes are cut from triangle meshes, not point clouds")
-    return verts, faces
+    from ..io.mesh import triangle_arrays
+
+    return triangle_arrays(verts, faces, "partial shapes are cut from triangle meshes, not point clouds")
 
 
 def _area(verts, faces) -> float:

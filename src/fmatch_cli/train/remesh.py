@@ -112,11 +112,9 @@ def remade(v, f, rng, targets=(3000, 20000)):
 
 
 def _arrays(v, f):
-    v = np.asarray(v, dtype=np.float64)
-    f = np.asarray(f, dtype=np.int64).reshape(-1, 3)
-    if len(f) == 0:
-        raise InputError("remeshing needs a triangle mesh, not a point cloud")
-    return v, f
+    from ..io.mesh import triangle_arrays
+
+    return triangle_arrays(v, f, "remeshing needs a triangle mesh, not a point cloud")
 
 
 def _split(v, f, marked_faces):
