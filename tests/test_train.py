@@ -68,6 +68,18 @@ class TestTraining(unittest.TestCase):
         self.assertIn("lambda_", cfg["learned"])
         self.assertNotEqual(cfg["learned"]["lambda_"], 100.0)  # lambda is learned
 
+    def _run_seeing_losses(self, tr):
+        """Run the trainer; [(ops_x, ops_y, partial_y)] of every step's loss."""
+        seen, loss = [], tr._loss
+
+        def spy(ops_x, ops_y, augment, partial_y=None):
+            seen.append((ops_x, ops_y, partial_y))
+            return loss(ops_x, ops_y, augment, partial_y)
+
+        tr._loss = spy
+        tr.run()
+        return seen
+
     def _whole_and_resumed(self, cfg, a, b):
         """(checkpoint a, checkpoint b): cfg() trained to its end into a, and into b interrupted by
         a real SIGINT after step 3 and resumed from there to its end."""
@@ -145,15 +157,7 @@ class TestTraining(unittest.TestCase):
         self.assertEqual([p.kind for p in tr.pool[0]], ["cut", "holes"])
         self.assertEqual(progress[-1], (6, 6))
         self.assertIn("partial shapes: 6 in the pool (3 plane cuts, 3 with holes,", logged[0])
-        seen = []
-        loss = tr._loss
-
-        def spy(ops_x, ops_y, augment, partial_y=None):
-            seen.append((ops_x, ops_y, partial_y))
-            return loss(ops_x, ops_y, augment, partial_y)
-
-        tr._loss = spy
-        tr.run()
+        seen = self._run_seeing_losses(tr)
         self.assertEqual(len(seen), 4)
         parts = {id(p.ops): p for ps in tr.pool for p in ps}
         for ops_x, ops_y, diag in seen:
@@ -196,15 +200,7 @@ class TestTraining(unittest.TestCase):
         self.assertIn("remeshed shapes: 6 in the pool (", logged[0])
         counts = [r.n_vertices for rs in tr.remade for r in rs]
         self.assertTrue(all(0.55 * 642 < n < 4.4 * 642 for n in counts) and len(set(counts)) > 1, counts)
-        seen = []
-        loss = tr._loss
-
-        def spy(ops_x, ops_y, augment, partial_y=None):
-            seen.append((ops_x, ops_y, partial_y))
-            return loss(ops_x, ops_y, augment, partial_y)
-
-        tr._loss = spy
-        tr.run()
+        seen = self._run_seeing_losses(tr)
         self.assertEqual(len(seen), 4)
         copies = {id(r.ops): r for rs in tr.remade for r in rs}
         for ops_x, ops_y, diag in seen:
