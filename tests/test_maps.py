@@ -6,7 +6,15 @@ import numpy as np
 import torch
 
 from fmatch_cli.evaluate import geodesic_errors
-from fmatch_cli.fmaps.maps import candidate_pairs, nn_query_both, sinkhorn_maps, zoomout, zoomout_both
+from fmatch_cli.fmaps.maps import (
+    candidate_pairs,
+    feature_p2p,
+    joint_span,
+    nn_query_both,
+    sinkhorn_maps,
+    zoomout,
+    zoomout_both,
+)
 from fmatch_cli.nn.diffusion_net import ShapeOps
 from fmatch_cli.spectral.preprocess import load_shape
 
@@ -22,6 +30,30 @@ class TestNnQueryBoth(unittest.TestCase):
             p2p_ab, p2p_ba = nn_query_both(a, b, chunk=chunk)
             self.assertTrue(torch.equal(p2p_ab, D.argmin(1)))
             self.assertTrue(torch.equal(p2p_ba, D.argmin(0)))
+
+
+class TestJointSpan(unittest.TestCase):
+    def test_low_rank_points_keep_products_in_fewer_dimensions(self):
+        """Features of a 256-channel layer from 128 hidden channels (plus its bias) span 129
+        dimensions: the points come back in 129 coordinates with the same dot products and
+        distances, and the searches over them give the same maps."""
+        g = torch.Generator().manual_seed(3)
+        W, bias = torch.randn(12, 40, generator=g), torch.randn(40, generator=g)
+        F_a, F_b = torch.randn(300, 12, generator=g) @ W + bias, torch.randn(250, 12, generator=g) @ W + bias
+        U_a, U_b = joint_span(F_a, F_b)
+        self.assertEqual((U_a.shape[1], U_b.shape[1]), (13, 13))
+        self.assertTrue(torch.allclose(U_a @ U_b.T, F_a @ F_b.T, rtol=1e-4, atol=1e-3))
+        self.assertTrue(torch.allclose(torch.cdist(U_a, U_b), torch.cdist(F_a, F_b), rtol=1e-4, atol=1e-3))
+        self.assertTrue(torch.equal(nn_query_both(U_a, U_b)[1], nn_query_both(F_a, F_b)[1]))
+        cosine = torch.nn.functional.normalize(F_a, dim=-1) @ torch.nn.functional.normalize(F_b, dim=-1).T
+        self.assertTrue(torch.equal(feature_p2p(F_a, F_b), cosine.argmax(1)))
+
+    def test_full_rank_or_no_clear_gap_left_as_is(self):
+        g = torch.Generator().manual_seed(4)
+        a, b = torch.randn(200, 30, generator=g), torch.randn(150, 30, generator=g)
+        self.assertIs(joint_span(a, b)[0], a)                             # full rank
+        scale = torch.logspace(0, -8, 30)                                  # decaying, no gap
+        self.assertEqual(joint_span(a * scale, b * scale)[1].shape[1], 30)
 
 
 class TestCandidatePairs(unittest.TestCase):

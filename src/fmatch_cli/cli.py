@@ -791,7 +791,10 @@ def transfer_cmd(path_a, path_b, corr, out_dir, out_old, scalar, labels, cmap, p
 
 def main(argv=None):
     """Console-script entry point: turns FmatchError into a one-line message."""
+    from .memory import reuse_freed_blocks
+
     warnings.showwarning = _showwarning
+    reuse_freed_blocks()
     try:
         cli.main(args=argv, prog_name="fmatch", standalone_mode=False)
     except click.exceptions.Abort:

@@ -131,8 +131,7 @@ def sinkhorn_maps(points_a: torch.Tensor, points_b: torch.Tensor, mass_a: torch.
 
 def feature_p2p(F_a: torch.Tensor, F_b: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
     """p2p_ab by maximum cosine similarity of features."""
-    F_a = torch.nn.functional.normalize(F_a, dim=-1)
-    F_b = torch.nn.functional.normalize(F_b, dim=-1)
+    F_a, F_b = joint_span(torch.nn.functional.normalize(F_a, dim=-1), torch.nn.functional.normalize(F_b, dim=-1))
     out = torch.empty(F_a.shape[0], dtype=torch.long, device=F_a.device)
     chunk = chunk or _chunk(F_b.shape[0])
     for s in range(0, F_a.shape[0], chunk):
@@ -152,6 +151,25 @@ def feature_embedding(F_a: torch.Tensor, F_b: torch.Tensor, dims: int = 32, weig
     _, V = torch.linalg.eigh(F_a.T @ F_a + F_b.T @ F_b)          # ascending eigenvalues
     V = V[:, -min(dims, V.shape[1]):] * weight
     return F_a @ V, F_b @ V
+
+
+def joint_span(points_a: torch.Tensor, points_b: torch.Tensor, rel_tol: float = 1e-6, gap: float = 1e-3,
+               keep: float = 0.75):
+    """Both point sets (n_a, d), (n_b, d) in coordinates of the subspace their rows span
+    (eigenvalues of their joint second moment above rel_tol times the largest), where that
+    subspace is clearly one (every other eigenvalue under `gap` times the smallest kept) of
+    under `keep` * d dimensions; else as they are. Every dot product and distance between the
+    points is kept (up to rounding), and a search over them costs rank / d of the full one.
+    Network features span at most the output layer's input width plus one (256 channels from
+    128 hidden)."""
+    d = points_a.shape[1]
+    w, V = torch.linalg.eigh((points_a.T @ points_a + points_b.T @ points_b).double())  # ascending
+    kept = w > rel_tol * float(w[-1].clamp(min=1e-30))
+    r = int(kept.sum())
+    if r >= keep * d or float(w[-r - 1]) > gap * float(w[-r]):
+        return points_a, points_b
+    V = V[:, kept].to(points_a.dtype)
+    return points_a @ V, points_b @ V
 
 
 def searches_subset(n_b: int, faces_b, max_targets: int) -> bool:

@@ -14,6 +14,7 @@ import torch
 from ..fmaps.maps import (
     feature_embedding,
     feature_p2p,
+    joint_span,
     nn_query_both,
     p2p_to_fmap,
     search,
@@ -41,7 +42,7 @@ def _feature_maps(F_a, F_b, faces_a, faces_b, max_targets: int):
     larger than max_targets."""
     if not (searches_subset(F_a.shape[0], faces_a, max_targets) or searches_subset(F_b.shape[0], faces_b, max_targets)):
         normalize = torch.nn.functional.normalize
-        return nn_query_both(normalize(F_a, dim=-1), normalize(F_b, dim=-1))  # cosine as distance
+        return nn_query_both(*joint_span(normalize(F_a, dim=-1), normalize(F_b, dim=-1)))  # cosine as distance
     return _feature_map(F_a, F_b, faces_b, max_targets), _feature_map(F_b, F_a, faces_a, max_targets)
 
 
@@ -129,7 +130,8 @@ def _network_maps(F_a, F_b, ops_a, ops_b, faces_b, max_targets, refine, feature_
             heading_aligned(ops_a.xyz, X_b, ops_a.mass, _feature_map(F_a, F_b, faces_b, max_targets), shift=coord_shift)
         ca, cb = coord_weight * X_a, coord_weight * X_b
         unit = torch.nn.functional.normalize
-        P_a, P_b = torch.cat([unit(F_a, dim=-1), ca], 1), torch.cat([unit(F_b, dim=-1), cb], 1)  # (n, c + 3)
+        U_a, U_b = joint_span(unit(F_a, dim=-1), unit(F_b, dim=-1))
+        P_a, P_b = torch.cat([U_a, ca], 1), torch.cat([U_b, cb], 1)  # (n, <= c + 3)
         emb_a, emb_b = (ca, cb) if emb_a is None else (torch.cat([emb_a, ca], 1), torch.cat([emb_b, cb], 1))
 
     def first():  # the first map A -> B

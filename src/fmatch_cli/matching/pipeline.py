@@ -28,6 +28,7 @@ from ..fmaps import axiomatic
 from ..fmaps.confidence import map_confidence
 from ..fmaps.maps import searches_subset, to_original
 from ..geometry.pose import CANDIDATES, up_name
+from ..memory import reuse_freed_blocks
 from ..nn.checkpoint import PARTIAL_MODELS, installed_models, load_model
 from ..nn.diffusion_net import ShapeOps
 from ..nn.losses import partial_diag
@@ -133,6 +134,7 @@ class Matcher:
     def __init__(self, model: str | None = None, method: str = "network", tta: int | str | None = None,
                  device="cpu", cache_dir=None, k: int | None = None, settings: Settings | None = None,
                  reuse: int = 16):
+        reuse_freed_blocks()  # memory.py: no fresh pages for every search block
         self.method, self.device, self.cache_dir = method, torch.device(device), cache_dir
         self.reuse, self._reused = reuse, collections.OrderedDict()  # key -> Shape or (F,)
         self.settings = DEFAULTS if settings is None else settings
