@@ -133,11 +133,13 @@ PEER_PAIRS = (("faust", "tr_reg_080", "tr_reg_085"), ("faust", "tr_reg_081", "tr
               ("smal", "00028740_ferrari", "00057894_ferrari"), ("smal", "MaleLion800", "hippo_alpha"))
 
 
-def peer_rows(urssm_dir: str, repeats: int, tmp: str, jobs_pairs: int = 10) -> dict:
+def peer_rows(urssm_dir: str, repeats: int, tmp: str, batch_shapes: int = 10) -> dict:
     """The default against URSSM (bench/urssm_peer.py: its released code and checkpoint, no
     refinement), each pair from scratch in a fresh process (fmatch with an empty spectral cache),
     median wall seconds over `repeats` runs, the runs of each repeat interleaved; then batch
-    mode on every pair of 5 FAUST_r test shapes (one process, warm cache) and --jobs 2."""
+    mode on every pair of `batch_shapes` FAUST_r test shapes (one process each, warm cache): the
+    cost of one more pair with --jobs 1, (T(all) - T(first pair)) / (pairs - 1), and the
+    whole batch's wall time with --jobs 1 against --jobs 2, the runs of each repeat interleaved."""
     from urssm_peer import urssm_commit, urssm_time
 
     data = os.environ.get("FMATCH_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
@@ -155,21 +157,35 @@ def peer_rows(urssm_dir: str, repeats: int, tmp: str, jobs_pairs: int = 10) -> d
         med = {k: statistics.median(v) for k, v in times.items()}
         rows[f"{dataset} {na} -> {nb}"] = dict(med, ratio=med["fmatch default"] / med["URSSM"])
         print(f"{na} -> {nb}", json.dumps(rows[f'{dataset} {na} -> {nb}']), flush=True)
-    shapes = [os.path.join(data, "FAUST_r", "off", f"tr_reg_{i:03d}.off") for i in range(80, 100, 4)]
-    pairs = [(x, y) for i, x in enumerate(shapes) for y in shapes[i + 1:]][:jobs_pairs]
+    shapes = [os.path.join(data, "FAUST_r", "off", f"tr_reg_{i:03d}.off") for i in range(80, 100, 20 // batch_shapes)]
+    pairs = [(x, y) for i, x in enumerate(shapes) for y in shapes[i + 1:]]
     env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, "peer-batch"))
     timed(fm + ["preprocess"] + shapes + ["-q"], env)
-    rows["batch"] = dict(per_pair=batch_seconds_per_pair(fm, pairs, tmp, env, repeats, tta=None))
-    f = os.path.join(tmp, "jobs-pairs.txt")
-    with open(f, "w") as fh:
-        fh.writelines(f"{x} {y}\n" for x, y in pairs)
-    for j in (1, 2):
-        rows["batch"][f"jobs {j}"] = statistics.median(
-            timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, f"jobs{j}-{r}"), "-j", str(j), "-q"],
-                  env)[0] for r in range(repeats))
+    files = {}
+    for n in (1, len(pairs)):
+        files[n] = os.path.join(tmp, f"batch-{n}.txt")
+        with open(files[n], "w") as fh:
+            fh.writelines(f"{x} {y}\n" for x, y in pairs[:n])
+    run = lambda n, j, d: timed(fm + ["match", "--pairs", files[n], "--out-dir", os.path.join(tmp, d), "-j", str(j),
+                                      "-q"], env)[0]
+    run(len(pairs), 1, "batch-warmup")
+    one, j1, j2 = [], [], []
+    for r in range(repeats):
+        one.append(run(1, 1, f"b1-{r}"))
+        j1.append(run(len(pairs), 1, f"j1-{r}"))
+        j2.append(run(len(pairs), 2, f"j2-{r}"))
+    rows["batch"] = {"pairs": len(pairs), "per_pair": statistics.median((t - t1) / (len(pairs) - 1)
+                                                                        for t, t1 in zip(j1, one)),
+                     "jobs 1": statistics.median(j1), "jobs 2": statistics.median(j2)}
     rows["batch"]["scaling"] = rows["batch"]["jobs 1"] / rows["batch"]["jobs 2"]
+    print("batch", json.dumps(rows["batch"]), flush=True)
     rows["urssm_commit"] = urssm_commit(urssm_dir)
     return rows
+
+
+def shapes_for(pairs: int) -> int:
+    """The number of shapes whose every pair makes `pairs` pairs."""
+    return int(round((1 + (1 + 8 * pairs) ** 0.5) / 2))
 
 
 def write_peer_markdown(peer: dict) -> None:
@@ -187,10 +203,11 @@ def write_peer_markdown(peer: dict) -> None:
             lines.append(f"| {name} | {row['URSSM']:.2f} | {row['fmatch default']:.2f} | {row['fmatch --tta 0']:.2f} "
                          f"| {row['ratio']:.2f} |")
     b = peer["batch"]
-    lines += ["", f"Batch mode (`fmatch match --pairs`, warm cache), every pair of 5 FAUST_r test shapes (10 pairs): "
-              f"{b['per_pair']:.2f} s per pair more in one process (the cost of one more pair, without start-up); "
-              f"the 10 pairs take {b['jobs 1']:.1f} s with `--jobs 1` and {b['jobs 2']:.1f} s with `--jobs 2` "
-              f"({b['scaling']:.2f}x). {peer['cpu']}, commit {peer['commit']}.", ""]
+    n = b.get("pairs", 10)
+    lines += ["", f"Batch mode (`fmatch match --pairs`, warm cache), every pair of {shapes_for(n)} FAUST_r test shapes "
+              f"({n} pairs): {b['per_pair']:.2f} s per pair more in one process (the cost of one more pair, without "
+              f"start-up); the {n} pairs take {b['jobs 1']:.1f} s with `--jobs 1` and {b['jobs 2']:.1f} s with "
+              f"`--jobs 2` ({b['scaling']:.2f}x), whole processes. {peer['cpu']}, commit {peer['commit']}.", ""]
     replace_section(os.path.join(HERE, "..", "BENCHMARKS.md"), "Speed against URSSM", "\n".join(lines))
 
 
