@@ -48,6 +48,22 @@ class TestJointSpan(unittest.TestCase):
         cosine = torch.nn.functional.normalize(F_a, dim=-1) @ torch.nn.functional.normalize(F_b, dim=-1).T
         self.assertTrue(torch.equal(feature_p2p(F_a, F_b), cosine.argmax(1)))
 
+    def test_shipped_model_features_in_their_129_dimensions(self):
+        """The shipped human model's normalised features of two example shapes: the 129
+        dimensions are found above float32's rounding, and the cosine map is kept."""
+        from fmatch_cli.nn.checkpoint import load_model
+
+        model, _ = load_model("faust")
+        ops = [ShapeOps.from_shape(load_shape(os.path.join(EX, f), k=200)[1])
+               for f in ("human_rest_3k.obj", "human_run01_3k.obj")]
+        with torch.no_grad():
+            F_a, F_b = (torch.nn.functional.normalize(model.features(o), dim=-1) for o in ops)
+        U_a, U_b = joint_span(F_a, F_b)
+        self.assertEqual(U_a.shape[1], 129)
+        self.assertTrue(torch.allclose(U_a @ U_b.T, F_a @ F_b.T, atol=1e-4))
+        same = (feature_p2p(F_a, F_b) == (F_a @ F_b.T).argmax(1)).float().mean()
+        self.assertGreater(float(same), 0.999)                            # ties aside
+
     def test_full_rank_or_no_clear_gap_left_as_is(self):
         g = torch.Generator().manual_seed(4)
         a, b = torch.randn(200, 30, generator=g), torch.randn(150, 30, generator=g)

@@ -153,7 +153,7 @@ def feature_embedding(F_a: torch.Tensor, F_b: torch.Tensor, dims: int = 32, weig
     return F_a @ V, F_b @ V
 
 
-def joint_span(points_a: torch.Tensor, points_b: torch.Tensor, rel_tol: float = 1e-6, gap: float = 1e-3,
+def joint_span(points_a: torch.Tensor, points_b: torch.Tensor, rel_tol: float = 1e-6, gap: float = 1e-2,
                keep: float = 0.75):
     """Both point sets (n_a, d), (n_b, d) in coordinates of the subspace their rows span
     (eigenvalues of their joint second moment above rel_tol times the largest), where that
@@ -166,7 +166,7 @@ def joint_span(points_a: torch.Tensor, points_b: torch.Tensor, rel_tol: float = 
     w, V = torch.linalg.eigh((points_a.T @ points_a + points_b.T @ points_b).double())  # ascending
     kept = w > rel_tol * float(w[-1].clamp(min=1e-30))
     r = int(kept.sum())
-    if r >= keep * d or float(w[-r - 1]) > gap * float(w[-r]):
+    if r == 0 or r >= keep * d or float(w[-r - 1]) > gap * float(w[-r]):
         return points_a, points_b
     V = V[:, kept].to(points_a.dtype)
     return points_a @ V, points_b @ V
