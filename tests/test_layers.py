@@ -7,7 +7,7 @@ from conftest import REPO
 
 SRC = os.path.join(REPO, "src", "fmatch_cli")
 # lowest first; a module's layer is its folder, or its name for a top-level module
-LAYERS = [("errors", "settings"), ("io",), ("geometry",), ("spectral",), ("nn",), ("fmaps",), ("matching",),
+LAYERS = [("errors", "settings", "memory"), ("io",), ("geometry",), ("spectral",), ("nn",), ("fmaps",), ("matching",),
           ("evaluate",), ("train",), ("outputs",), ("api", "cli", "__main__", "__init__")]
 RANK = {name: i for i, names in enumerate(LAYERS) for name in names}
 

@@ -9,7 +9,6 @@ and up to 256 MB of freed heap is kept for reuse, not returned to the system at 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 
 MMAP_THRESHOLD = 32 << 20  # glibc's maximum on 64-bit systems
 TRIM_THRESHOLD = 256 << 20
@@ -24,7 +23,7 @@ def reuse_freed_blocks() -> bool:
         return _done[0]
     ok = False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL("libc.so.6")  # glibc's name; absent elsewhere (OSError)
         ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
             bool(libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     except (OSError, AttributeError, TypeError):
