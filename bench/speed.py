@@ -24,7 +24,6 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CC0 = os.path.join(HERE, "..", "examples", "meshes", "full")  # the 13k CC0 human, two poses
