@@ -9,24 +9,20 @@ and up to 256 MB of freed heap is kept for reuse, not returned to the system at 
 from __future__ import annotations
 
 import ctypes
+import functools
 
 MMAP_THRESHOLD = 32 << 20  # glibc's maximum on 64-bit systems
 TRIM_THRESHOLD = 256 << 20
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (malloc.h)
-_done = []
 
 
+@functools.cache
 def reuse_freed_blocks() -> bool:
     """Set glibc's thresholds once per process (module docstring); False where the C library
     is not glibc (nothing changed)."""
-    if _done:
-        return _done[0]
-    ok = False
     try:
         libc = ctypes.CDLL("libc.so.6")  # glibc's name; absent elsewhere (OSError)
-        ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
             bool(libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     except (OSError, AttributeError, TypeError):
-        ok = False
-    _done.append(ok)
-    return ok
+        return False
