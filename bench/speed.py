@@ -24,7 +24,6 @@ import sys
 import tempfile
 import time
 
-
 HERE = os.path.dirname(os.path.abspath(__file__))
 CC0 = os.path.join(HERE, "..", "examples", "meshes", "full")  # the 13k CC0 human, two poses
 EXAMPLES = os.path.join(HERE, "..", "examples", "meshes")
@@ -81,24 +80,37 @@ def batch_pairs(size: str, a: str, b: str) -> list[tuple[str, str]]:
     return [(a, b), (b, a)]
 
 
-def batch_seconds_per_pair(fm, pairs, tmp, env, repeats: int, tta: str | None = "0") -> float:
-    """Median over repeats of (T(all pairs) - T(first pair)) / (pairs - 1) for one
-    `fmatch match --pairs` process each, warm cache, --tta tta (None: the default): the cost of
-    one more pair in a batch, without process start, imports and model load."""
+def batch_runs(fm, pairs, tmp, env, repeats: int, extra=(), jobs=(1,)) -> tuple[list, dict]:
+    """Wall seconds of `fmatch match --pairs` processes on a warm cache (after one untimed run of
+    all pairs, which fills it): ([T(first pair)] per repeat, {j: [T(all pairs) with --jobs j]}),
+    the runs of each repeat interleaved; extra: more options for every run."""
     files = []
     for n in (1, len(pairs)):
         f = os.path.join(tmp, f"pairs{n}.txt")
         with open(f, "w") as fh:
             fh.writelines(f"{x} {y}\n" for x, y in pairs[:n])
         files.append(f)
-    extra = [] if tta is None else ["--tta", tta]
-    run = lambda f, d: timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, d), "-q"] + extra, env)[0]
-    run(files[1], "batch-warmup")  # fills the cache for every shape
-    per = []
+    run = lambda f, j, d: timed(fm + ["match", "--pairs", f, "--out-dir", os.path.join(tmp, d), "-j", str(j), "-q"]
+                                + list(extra), env)[0]
+    run(files[1], 1, "batch-warmup")
+    first, whole = [], {j: [] for j in jobs}
     for r in range(repeats):
-        t1, tn = run(files[0], f"b1-{r}"), run(files[1], f"bn-{r}")
-        per.append((tn - t1) / (len(pairs) - 1))
-    return statistics.median(per)
+        first.append(run(files[0], 1, f"b1-{r}"))
+        for j in jobs:
+            whole[j].append(run(files[1], j, f"bn{j}-{r}"))
+    return first, whole
+
+
+def per_pair(first: list, whole: list, pairs: int) -> float:
+    """Median over repeats of (T(all pairs) - T(first pair)) / (pairs - 1): the cost of one more
+    pair in a batch, without process start, imports and model load."""
+    return statistics.median((tn - t1) / (pairs - 1) for t1, tn in zip(first, whole))
+
+
+def batch_seconds_per_pair(fm, pairs, tmp, env, repeats: int, tta: str | None = "0") -> float:
+    """per_pair of one process with --tta tta (None: the default), warm cache (batch_runs)."""
+    first, whole = batch_runs(fm, pairs, tmp, env, repeats, [] if tta is None else ["--tta", tta])
+    return per_pair(first, whole[1], len(pairs))
 
 
 def train_step_seconds(a: str, b: str, steps: int, sample: int = 800) -> None:
@@ -160,31 +172,13 @@ def peer_rows(urssm_dir: str, repeats: int, tmp: str, batch_shapes: int = 10) ->
     pairs = [(x, y) for i, x in enumerate(shapes) for y in shapes[i + 1:]]
     env = dict(os.environ, FMATCH_CACHE=os.path.join(tmp, "peer-batch"))
     timed(fm + ["preprocess"] + shapes + ["-q"], env)
-    files = {}
-    for n in (1, len(pairs)):
-        files[n] = os.path.join(tmp, f"batch-{n}.txt")
-        with open(files[n], "w") as fh:
-            fh.writelines(f"{x} {y}\n" for x, y in pairs[:n])
-    run = lambda n, j, d: timed(fm + ["match", "--pairs", files[n], "--out-dir", os.path.join(tmp, d), "-j", str(j),
-                                      "-q"], env)[0]
-    run(len(pairs), 1, "batch-warmup")
-    one, j1, j2 = [], [], []
-    for r in range(repeats):
-        one.append(run(1, 1, f"b1-{r}"))
-        j1.append(run(len(pairs), 1, f"j1-{r}"))
-        j2.append(run(len(pairs), 2, f"j2-{r}"))
-    rows["batch"] = {"pairs": len(pairs), "per_pair": statistics.median((t - t1) / (len(pairs) - 1)
-                                                                        for t, t1 in zip(j1, one)),
-                     "jobs 1": statistics.median(j1), "jobs 2": statistics.median(j2)}
+    first, whole = batch_runs(fm, pairs, tmp, env, repeats, jobs=(1, 2))
+    rows["batch"] = {"shapes": len(shapes), "pairs": len(pairs), "per_pair": per_pair(first, whole[1], len(pairs)),
+                     "jobs 1": statistics.median(whole[1]), "jobs 2": statistics.median(whole[2])}
     rows["batch"]["scaling"] = rows["batch"]["jobs 1"] / rows["batch"]["jobs 2"]
     print("batch", json.dumps(rows["batch"]), flush=True)
     rows["urssm_commit"] = urssm_commit(urssm_dir)
     return rows
-
-
-def shapes_for(pairs: int) -> int:
-    """The number of shapes whose every pair makes `pairs` pairs."""
-    return int(round((1 + (1 + 8 * pairs) ** 0.5) / 2))
 
 
 def write_peer_markdown(peer: dict) -> None:
@@ -202,8 +196,8 @@ def write_peer_markdown(peer: dict) -> None:
             lines.append(f"| {name} | {row['URSSM']:.2f} | {row['fmatch default']:.2f} | {row['fmatch --tta 0']:.2f} "
                          f"| {row['ratio']:.2f} |")
     b = peer["batch"]
-    n = b.get("pairs", 10)
-    lines += ["", f"Batch mode (`fmatch match --pairs`, warm cache), every pair of {shapes_for(n)} FAUST_r test shapes "
+    n, shapes = b.get("pairs", 10), b.get("shapes", 5)
+    lines += ["", f"Batch mode (`fmatch match --pairs`, warm cache), every pair of {shapes} FAUST_r test shapes "
               f"({n} pairs): {b['per_pair']:.2f} s per pair more in one process (the cost of one more pair, without "
               f"start-up); the {n} pairs take {b['jobs 1']:.1f} s with `--jobs 1` and {b['jobs 2']:.1f} s with "
               f"`--jobs 2` ({b['scaling']:.2f}x), whole processes. {peer['cpu']}, commit {peer['commit']}.", ""]
