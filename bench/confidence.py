@@ -63,15 +63,23 @@ OFFSET_MODELS = ("smal", "zoomout")  # the models with an offset of their own (c
 
 def fit(rows, l2: float = 1e-2, bad_weight: float = 1.0):
     """Logistic regression of 'error < GOOD_ERROR' on the residual features, weights kept <= 0, and
-    an offset per model of OFFSET_MODELS (rows["model"]), with a small L2 penalty on the
-    standardised weights: (intercept, weights, offsets). bad_weight: the weight of a map with
-    error over BAD_ERROR against 1 for the others (a missed wrong map costs more than a warned
-    good one)."""
-    from scipy.optimize import minimize
-
+    an offset per model of OFFSET_MODELS (rows["model"]): (intercept, weights, offsets); see
+    fit_logistic."""
     X = np.array([confidence.features(r) for r in rows["residuals"]])
     X = np.hstack([X, np.array([[m == o for o in OFFSET_MODELS] for m in rows["model"]], dtype=float)])
-    err = np.array(rows["error"])
+    n = len(confidence.NAMES)
+    b, w = fit_logistic(X, np.array(rows["error"]), n, l2, bad_weight)
+    return b, w[:n], dict(zip(OFFSET_MODELS, map(float, w[n:])))
+
+
+def fit_logistic(X, err, bounded: int, l2: float = 1e-2, bad_weight: float = 1.0):
+    """(intercept, weights (d,)) of the logistic regression of 'err < GOOD_ERROR' on X (m, d), the
+    first `bounded` weights kept <= 0 (a larger residual never raises the confidence), the others
+    free, with a small L2 penalty on the standardised weights. bad_weight: the weight of a map
+    with error over BAD_ERROR against 1 for the others (a missed wrong map costs more than a
+    warned good one)."""
+    from scipy.optimize import minimize
+
     y = (err < DEFAULTS.confidence.good_error).astype(float)
     c = np.where(err > BAD_ERROR, bad_weight, 1.0)
     c = c / c.mean()
@@ -85,12 +93,10 @@ def fit(rows, l2: float = 1e-2, bad_weight: float = 1.0):
         return (c * (np.logaddexp(0, z) - y * z)).mean() + l2 * (w[1:] ** 2).sum(), \
             np.concatenate([[g.mean()], Z.T @ g / len(y) + 2 * l2 * w[1:]])
 
-    # residual weights <= 0: a larger residual never raises the confidence; offsets free
-    n = len(confidence.NAMES)
-    bounds = [(None, None)] + [(None, 0.0)] * n + [(None, None)] * len(OFFSET_MODELS)
+    bounds = [(None, None)] + [(None, 0.0)] * bounded + [(None, None)] * (X.shape[1] - bounded)
     w = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B", bounds=bounds).x
     weights = w[1:] / sd
-    return float(w[0] - (mu * weights).sum()), weights[:n], dict(zip(OFFSET_MODELS, map(float, weights[n:])))
+    return float(w[0] - (mu * weights).sum()), weights
 
 
 def rule_counts(err, conf) -> str:
