@@ -3,8 +3,9 @@
     python bench/model_choice.py [--data DIR] [--sets val,test,other] [--max-pairs N]
 
 For each pair the pipeline's own choose_model stage: for two whole shapes the models' spectral
-distances (model_choice.spectral_distances), for a partial A the partial-shape models'
-unsupervised losses (no TTA), and the model chosen. Validation pairs are made of training shapes (FAUST_r
+distances (model_choice.spectral_distances), for a partial A those of B alone (or the
+partial-shape models' unsupervised losses, no TTA, with model_choice.partial_by_template
+false), and the model chosen. Validation pairs are made of training shapes (FAUST_r
 tr_reg_000-079, SMAL_r train.txt; 12 evenly spaced pairs each), which is where the rule was
 chosen; test pairs are every FAUST_r and SMAL_r test pair and every SHREC'16 partial shape
 with its full shape (humans: david, michael, victoria; the others are animals and a centaur).

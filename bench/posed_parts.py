@@ -12,6 +12,9 @@ path (`Matcher.match(A, B)`, partial detected):
 - Y: for people, another pose of X's subject (the first half of the pairs) or another subject in
   another pose (the second half); for animals, another training animal.
 
+With --near the parts keep nearly all of X (a cut keeping 85-92% or 90-97%, 1-2 or 2-3 holes
+keeping the same), where the 90% area rule (partial.area_ratio) decides whether A is a part.
+
 Each part is scored by the mean geodesic error x100 on Y over X's ground-truth points that the
 part keeps, and by the coverage IoU: the mean of the area-weighted IoUs inside and outside of
 the region of B that `fmatch match` reports (`coverage`) against the region the ground-truth
@@ -45,6 +48,8 @@ from coverage import write_off  # noqa: E402
 SEED = 37037
 CUT_BANDS = ((0.5, 0.65), (0.65, 0.8))            # shares of the area a cut keeps, by pair parity
 HOLE_BANDS = (((4, 5), (0.65, 0.75)), ((6, 7), (0.75, 0.85)))  # (hole counts, shares kept)
+NEAR_CUT_BANDS = ((0.85, 0.92), (0.9, 0.97))      # --near: parts that keep nearly all of X
+NEAR_HOLE_BANDS = (((1, 2), (0.85, 0.92)), ((2, 3), (0.9, 0.97)))
 
 
 def training_names(data, ds):
@@ -68,7 +73,7 @@ def pick_pair(rng, names, ds, i, n_pairs):
     return x, f"tr_reg_{10 * other_subject + other_pose:03d}", "other person"
 
 
-def posed_parts(data, n_pairs, work, sets=("faust", "smal"), seed=SEED):
+def posed_parts(data, n_pairs, work, sets=("faust", "smal"), seed=SEED, near=False):
     """[dict(name, set, target, kind, keep, a, b, gt_a, gt_b)]: gt_a indexes the part's vertices,
     gt_b Y's, both for the ground-truth points the part keeps."""
     from fmatch_cli.io.map_files import read_vertex_list
@@ -86,10 +91,11 @@ def posed_parts(data, n_pairs, work, sets=("faust", "smal"), seed=SEED):
             vx = read_vertex_list(os.path.join(root, "corres", x + ".vts"))
             vy = read_vertex_list(os.path.join(root, "corres", y + ".vts"))
             total = float(face_areas(mx.vertices, mx.faces).sum())
-            counts, hole_keep = HOLE_BANDS[i % 2]
+            counts, hole_keep = (NEAR_HOLE_BANDS if near else HOLE_BANDS)[i % 2]
+            cut_keep = (NEAR_CUT_BANDS if near else CUT_BANDS)[i % 2]
             for kind in ("cut", "holes"):
                 if kind == "cut":
-                    kept, faces = plane_cut(mx.vertices, mx.faces, rng, keep=CUT_BANDS[i % 2])
+                    kept, faces = plane_cut(mx.vertices, mx.faces, rng, keep=cut_keep)
                 else:
                     kept, faces = geodesic_holes(mx.vertices, mx.faces, rng, n_holes=counts, keep=hole_keep)
                 name = f"{ds}_{i:02d}_{x}_{kind}"
@@ -183,6 +189,8 @@ def main():
     ap.add_argument("--pairs", type=int, default=16, help="pairs per dataset; each gives a cut and a holed part")
     ap.add_argument("--seed", type=int, default=SEED,
                     help=f"the parts' seed [{SEED}: the validation set; another: a set to fit on, in its own --work]")
+    ap.add_argument("--near", action="store_true",
+                    help="parts keeping 85-97%% of X (cuts; 1-3 holes), in their own --work: the 90%% area rule's edge")
     ap.add_argument("--tta", default="auto", help="auto (the default) or a step count")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="any setting, as fmatch match --set (repeatable)")
@@ -192,7 +200,12 @@ def main():
     ap.add_argument("--save-maps", action="store_true",
                     help="also write each part's map as --work/maps/LABEL/NAME.npy (for refitting the confidence)")
     ap.add_argument("--label", default=None, help="the row's name in posed_parts.json [default: from the flags]")
+    ap.add_argument("--rescore", action="store_true",
+                    help="match nothing: recompute the --label row's confidences from its recorded residuals "
+                         "with the current confidence.partial weights, and its summary")
     args = ap.parse_args()
+    if args.rescore:
+        return rescore(args.label)
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
     from fmatch_cli.settings import parse_assignments
@@ -203,7 +216,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or tmp
         os.makedirs(work, exist_ok=True)
-        parts = posed_parts(args.data, args.pairs, work, tuple(args.sets.split(",")), args.seed)
+        parts = posed_parts(args.data, args.pairs, work, tuple(args.sets.split(",")), args.seed, args.near)
         if args.save_maps:
             maps = os.path.join(work, "maps", label)
             os.makedirs(maps, exist_ok=True)
@@ -227,10 +240,28 @@ def main():
     print(label, json.dumps(summary, indent=1))
     out = os.path.join(HERE, "results", "posed_parts.json")
     old = json.load(open(out)) if os.path.exists(out) else {}
-    old[label] = dict(summary=summary, parts=rows, seed=args.seed, cpu=cpu_name(), commit=git_commit(),
+    old[label] = dict(summary=summary, parts=rows, seed=args.seed, near=args.near, cpu=cpu_name(), commit=git_commit(),
                       command="python bench/posed_parts.py " + " ".join(sys.argv[1:]))
     with open(out + ".tmp", "w") as fh:
         json.dump(old, fh, indent=1)
+    os.replace(out + ".tmp", out)
+
+
+def rescore(label):
+    """posed_parts.json's row `label` with each partial A's confidence recomputed from its residuals."""
+    from fmatch_cli.fmaps.confidence import partial_score
+
+    out = os.path.join(HERE, "results", "posed_parts.json")
+    results = json.load(open(out))
+    entry = results[label]
+    for row in entry["parts"]:
+        if row["partial"]:  # a part taken as a whole shape keeps the full-shape confidence
+            row["confidence"] = round(partial_score(row["residuals"], model=row["model"]), 3)
+    entry["summary"] = summarise(entry["parts"])
+    entry["rescored"] = dict(commit=git_commit(), command="python bench/posed_parts.py --rescore --label " + label)
+    print(label, json.dumps(entry["summary"], indent=1))
+    with open(out + ".tmp", "w") as fh:
+        json.dump(results, fh, indent=1)
     os.replace(out + ".tmp", out)
 
 

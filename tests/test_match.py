@@ -419,6 +419,21 @@ class TestShippedModel(unittest.TestCase):
         self.assertLess(errs[None], 0.5)
         self.assertLess(errs[None], errs[0])
 
+    def test_a_part_adapts_only_with_partial_adapt(self):
+        """--tta auto on a part that nothing places (registration off): by default its trained
+        weights' map is written (tta_stop partial, no step); with tta.partial_adapt it adapts."""
+        with tempfile.TemporaryDirectory() as d:
+            part, _ = turned_upper_half(REST, os.path.join(d, "upper.obj"))
+            steps = {}
+            for adapt in (False, True):
+                settings = DEFAULTS.replace(**{"partial.rigid": False, "tta.partial_adapt": adapt,
+                                               "tta.max_steps": 3, "tta.far_max_steps": 3})
+                info = Matcher(cache_dir=os.path.join(d, "c"), settings=settings).match(part, REST).info
+                self.assertTrue(info["partial"])
+                steps[adapt] = (info["tta_steps"], info["tta_stop"])
+        self.assertEqual(steps[False], (0, "partial"))
+        self.assertGreater(steps[True][0], 0)
+
     @pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
     def test_a_part_in_another_pose_is_matched_by_its_anchored_piece(self):
         """A bumpy plate folded along a line, cut short, turned and moved, matched to the flat

@@ -52,7 +52,8 @@ def test_auto_picks_the_human_model_for_people(tmp_path):
 @pytest.mark.slow  # over 10 s: `pytest -m 'not slow'` skips it
 def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     """With shipped partial-shape models installed, `--model auto` chooses among them for a
-    partial A and among the full-shape models otherwise; a named model is used as it is."""
+    partial A (by B's spectrum; by the pair loss without model_choice.partial_by_template) and
+    among the full-shape models otherwise; a named model is used as it is."""
     import trimesh
 
     from fmatch_cli.nn import checkpoint
@@ -71,6 +72,11 @@ def test_auto_matches_a_partial_a_with_a_partial_model(tmp_path, monkeypatch):
     trimesh.Trimesh(mesh.vertices, mesh.faces[keep]).export(part)
     matcher = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache"), settings=DEFAULTS.replace(**{"refine.start": 0}))
     res = matcher.match(part, os.path.join(EXAMPLES, "human_run01_3k.obj"))
+    assert res.info["partial"] and set(res.info["model_distances"]) == set(PARTIAL_MODELS)
+    assert res.info["model"] == "faust_partial"  # B's spectrum is a person's
+    by_loss = Matcher("auto", tta=0, cache_dir=str(tmp_path / "cache"), settings=DEFAULTS.replace(
+        **{"refine.start": 0, "model_choice.partial_by_template": False}))
+    res = by_loss.match(part, os.path.join(EXAMPLES, "human_run01_3k.obj"))
     assert res.info["partial"] and set(res.info["model_losses"]) == set(PARTIAL_MODELS)
     assert res.info["model"] == min(res.info["model_losses"], key=res.info["model_losses"].get)
     res = matcher.match(full, os.path.join(EXAMPLES, "human_run01_3k.obj"))

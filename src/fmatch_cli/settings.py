@@ -74,7 +74,7 @@ class TTASettings:
     at least `confident` is kept; a less confident one of a model in doubtful_models adapts
     doubtful_scope for doubtful_steps steps and, with `select`, the less distorted of the two
     maps is written; other models' doubtful maps are written as they are, with a warning. A part adapts where it is
-    not placed on B. Without the confidence test (confident none) the first loss decides: below
+    not placed on B, with partial_adapt. Without the confidence test (confident none) the first loss decides: below
     far_loss near_scope adapts up to max_steps, above it far_scope up to far_max_steps, each
     stopping where the loss stops falling (window, min_drop). `--tta N`: N steps of `scope`."""
 
@@ -93,6 +93,7 @@ class TTASettings:
     doubtful_scope: str = "all"    # the weights a doubtful map adapts; [tta-val]
     doubtful_models: list = field(default_factory=lambda: ["faust"])  # adapt their doubtful maps; [tta-val], [cost]
     select: bool = True            # after a doubtful map keep the less distorted of the two; [tta-val]
+    partial_adapt: bool = False    # a part not placed on B adapts (false: written as it is); [posed-parts-val]
 
 
 @dataclass
@@ -143,6 +144,10 @@ class ConfidenceSettings:
         orthogonality=1e-2, area=1e-2, bijectivity=1e-3, orientation=1e-3))  # log(residual + floor); [conf-val]
     typical: dict = field(default_factory=lambda: dict(
         orthogonality=0.3, area=0.2, bijectivity=0.01, orientation=0.01))  # for a missing residual; [conf-val]
+    partial: dict = field(default_factory=lambda: dict(  # a partial A's map (partial_score); [posed-parts-val]
+        intercept=-9.092, weights=dict(slanted=-3.807, excess=-2.606, orientation=-0.63, distortion=-0.654),
+        offsets=dict(smal_partial=-0.205), floors=dict(slanted=1e-2, excess=1e-2, orientation=1e-3, distortion=1e-2),
+        typical=dict(slanted=0.35, excess=0.35, orientation=0.03, distortion=0.08)))
 
 
 @dataclass
@@ -156,11 +161,13 @@ class CoverageSettings:
 @dataclass
 class ModelChoiceSettings:
     """`--model auto`: for two whole shapes the shipped model whose training shapes have the
-    nearest Laplacian spectra; for a partial A the partial-shape model with the lowest
-    unsupervised loss on the pair (docs/model-choice.md)."""
+    nearest Laplacian spectra; for a partial A the partial form of the model nearest B's
+    spectrum, or (partial_by_template false) the one with the lowest unsupervised loss on the
+    pair (docs/model-choice.md)."""
 
     eigenvalues: int = 10          # eigenvalues in the spectral signature (10, 20, 30, 40, 60); [kind-val]
     sample: int = 1000             # vertices per shape in the loss (a partial A, a model's frames); [tta-val]
+    partial_by_template: bool = True   # a partial A: the model of B's spectrum, not the lowest loss; [posed-parts-val]
 
 
 @dataclass

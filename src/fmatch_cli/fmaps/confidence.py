@@ -18,6 +18,12 @@ The score is a logistic model of the log residuals with an offset per shipped mo
 animal model's good maps have larger residuals than the human model's), fitted on validation
 pairs of training shapes and of shapes remade from them (docs/confidence.md): the chance that
 the map's mean geodesic error is below settings.ConfidenceSettings.good_error (x100, unit area).
+
+A partial A (r times B's area) has no orthogonal functional map, nor B's whole area to cover,
+so its map is scored by a model of its own (partial_score, fitted on posed parts of training
+shapes) on four residuals (partial_residuals): slanted (||r C C^T - D||_F / sqrt(k), C's rows
+beyond the first r k empty and the others orthonormal over r), area excess (A's area piled
+onto B beyond B's own, the uncovered rest no error), orientation, and the geodesic distortion.
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ import numpy as np
 from ..settings import DEFAULTS, ConfidenceSettings
 
 NAMES = ("orthogonality", "area", "bijectivity", "orientation")  # the residuals, in the model's order
+PARTIAL_NAMES = ("slanted", "excess", "orientation", "distortion")  # a partial A's (partial_residuals)
 _S = DEFAULTS.confidence  # the fitted model and its threshold: settings.ConfidenceSettings
 LOW_CONFIDENCE = _S.low  # the default warning threshold (settings: confidence.low)
 
@@ -80,6 +87,73 @@ def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, 
                 area=area_distortion(mass_a, mass_b, p2p_ab),
                 bijectivity=None if p2p_ba is None else bijectivity(xyz_a, mass_a, p2p_ab, np.asarray(p2p_ba)),
                 orientation=orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab))
+
+
+def partial_count(k: int, area_ratio: float) -> int:
+    """How many of a part's first k eigenfunctions correspond to the full shape's first k: about
+    k * area_ratio by Weyl's law (nn.losses.partial_diag, the slope of Rodola et al. 2017)."""
+    return max(1, min(k, int(round(k * area_ratio))))
+
+
+def slanted(evecs_a, mass_a, evecs_b, p2p_ab, area_ratio: float, k: int = _S.k_ortho) -> float:
+    """||r C C^T - D||_F / sqrt(k) for a part A of r = area_ratio times B's area, each in its own
+    unit-area frame: C_ba (k, k) = Phi_a^T M_a Phi_b[p2p_ab], D = diag(1 on the first
+    partial_count(k, r), 0 beyond). B's eigenfunctions restricted to where A lands span A's
+    first r k (the slanted diagonal), each of A's of squared norm 1 / r there."""
+    k = int(min(k, evecs_a.shape[1], evecs_b.shape[1]))
+    C = (evecs_a[:, :k] * mass_a[:, None]).T @ evecs_b[p2p_ab, :k]
+    D = np.zeros(k)
+    D[:partial_count(k, area_ratio)] = 1.0
+    return float(np.linalg.norm(area_ratio * (C @ C.T) - np.diag(D)) / math.sqrt(k))
+
+
+def area_excess(mass_a, mass_b, p2p_ab, area_ratio: float) -> float:
+    """Share in [0, 1] of a part A's area carried by p2p_ab onto B beyond B's own area there
+    (over area_ratio): 0 where A lands spread like B's surface, 1 - r where it piles onto one
+    vertex. The uncovered rest of B is no error for a part."""
+    pushed = np.bincount(p2p_ab, weights=mass_a / mass_a.sum(), minlength=mass_b.shape[0])
+    return float(np.maximum(pushed - mass_b / (mass_b.sum() * area_ratio), 0.0).sum())
+
+
+def partial_residuals(shape_a, shape_b, p2p_ab, area_ratio: float, distortion: float | None = None,
+                      k_ortho: int = _S.k_ortho) -> dict:
+    """Residuals of a partial A's map p2p_ab (cleaned vertices) onto B, both
+    spectral.SpectralShape, in PARTIAL_NAMES' order: slanted, area excess, orientation and the
+    geodesic distortion given (matching.partial.map_distortions; None: missing)."""
+    p2p_ab = np.asarray(p2p_ab, dtype=np.int64)
+    return dict(slanted=slanted(shape_a.evecs, shape_a.mass, shape_b.evecs, p2p_ab, area_ratio, k_ortho),
+                excess=area_excess(shape_a.mass, shape_b.mass, p2p_ab, area_ratio),
+                orientation=orientation(shape_a.vertices, shape_a.faces, shape_b.vertices, shape_b.faces, p2p_ab),
+                distortion=distortion)
+
+
+def partial_features(res: dict, cfg: ConfidenceSettings = _S) -> np.ndarray:
+    """partial_score's inputs, in PARTIAL_NAMES' order: log(residual + floor), the orientation's
+    log-odds (a share of A: a mirrored map turns over nearly all of it, so a flip weighs as much
+    as the other residuals together), cfg.partial["typical"] where a residual is missing."""
+    p = cfg.partial
+    v = {n: p["typical"][n] if res.get(n) is None else res[n] for n in PARTIAL_NAMES}
+    f = p["floors"]
+    return np.array([math.log((v[n] + f[n]) / (1.0 - v[n] + f[n])) if n == "orientation" else math.log(v[n] + f[n])
+                     for n in PARTIAL_NAMES])
+
+
+def partial_score(res: dict, cfg: ConfidenceSettings = _S, model: str | None = None) -> float:
+    """A partial map's confidence in [0, 1] from partial_residuals: cfg.partial's logistic model
+    of partial_features, with the offset of `model` (cfg.partial["offsets"]; others none)."""
+    p = cfg.partial
+    w = np.array([p["weights"][n] for n in PARTIAL_NAMES])
+    z = p["intercept"] + p["offsets"].get(model, 0.0) + float(partial_features(res, cfg) @ w)
+    return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+
+
+def part_confidence(shape_a, shape_b, p2p_ab, area_ratio: float, distortion: float | None = None,
+                    cfg: ConfidenceSettings = _S, model: str | None = None) -> dict:
+    """info entries for a partial A's map p2p_ab (cleaned vertices) onto B, as map_confidence:
+    confidence (partial_score) and the raw residuals (partial_residuals)."""
+    res = partial_residuals(shape_a, shape_b, p2p_ab, area_ratio, distortion, cfg.k_ortho)
+    return dict(confidence=round(partial_score(res, cfg, model), 4),
+                residuals={n: None if v is None else round(v, 5) for n, v in res.items()})
 
 
 def features(res: dict, cfg: ConfidenceSettings = _S) -> np.ndarray:

@@ -9,8 +9,10 @@ form (experiments/spectral_choice.py: remeshed, decimated, subdivided, noisy, tu
 shapes with their own subject left out, SHREC'16's TOSCA shapes, the CC0 body) every person
 and every animal was routed to its kind's model (docs/model-choice.md).
 
-A partial A (its spectrum is not a whole shape's): the partial-shape model whose unsupervised
-loss on the pair is lowest (validated on parts, docs/model-choice.md). Each model computes its
+A partial A (its spectrum is not a whole shape's): the partial form of the model whose training
+spectra are nearest B's (B is a whole shape; settings model_choice.partial_by_template), or
+else the partial-shape model whose unsupervised loss on the pair is lowest
+(docs/model-choice.md). For the loss, each model computes its
 features and both functional maps on the pair as it is (no adaptation), and is scored by the
 training loss in its partial-shape form on one fixed vertex sample, the same for every model.
 A model with coordinate input in the canonical pose (pose.py) is scored in the frames of A and
@@ -108,24 +110,28 @@ def pair_losses(models: dict, ops_a, ops_b, partial_a=None, sample: int = DEFAUL
 
 def choose_model(models: dict, ops_a, ops_b, partial_a=None, any_up_a: bool = False,
                  sample: int = DEFAULTS.model_choice.sample, evals=None,
-                 eigenvalues: int = DEFAULTS.model_choice.eigenvalues, features=None) -> tuple:
+                 eigenvalues: int = DEFAULTS.model_choice.eigenvalues, features=None,
+                 by_template: bool = DEFAULTS.model_choice.partial_by_template) -> tuple:
     """(name, {name: score} or None, ops_a, ops_b, pose, (F_a, F_b) or None): the model that
     fits the pair, the shapes as it sees them and its features of them (pair_poses).
 
     evals = (evals_a, evals_b) and two whole shapes (partial_a None): the model with the nearest
     training spectra (spectral_distances; the scores are distances), then only its frames
-    chosen. Otherwise (a partial A, or no evals) the model with the lowest pair loss (scores:
-    losses). One model without a pose to choose is taken as it is, nothing computed.
+    chosen; a partial A with by_template: the same, from B's spectrum alone (the template is a
+    whole shape). Otherwise (a partial A, or no evals) the model with the lowest pair loss
+    (scores: losses). One model without a pose to choose is taken as it is, nothing computed.
     features(name, ops) -> (n, c): the trained weights' features of ops_a or ops_b where the
     chosen model has no frames to choose [default: computed here]."""
     if len(models) == 1 and not uses_pose(next(iter(models.values()))):
         return next(iter(models)), None, ops_a, ops_b, None, None
-    if evals is not None and partial_a is None and len(models) > 1:
-        scores = spectral_distances(list(models), *evals, n=eigenvalues)
+    if evals is not None and (partial_a is None or by_template) and len(models) > 1:
+        evals_a, evals_b = evals if partial_a is None else (evals[1], evals[1])  # a part: B's spectrum
+        scores = spectral_distances(list(models), evals_a, evals_b, n=eigenvalues)
         name = min(scores, key=scores.get)
         model = models[name]
         if uses_pose(model):  # its frames: the lowest loss (pair_poses)
-            return (name, scores) + pair_poses({name: model}, ops_a, ops_b, None, sample, any_up_a=any_up_a)[name][1:]
+            return (name, scores) + pair_poses({name: model}, ops_a, ops_b, partial_a, sample,
+                                               any_up_a=any_up_a)[name][1:]
         with torch.no_grad():
             feats = features or (lambda _, ops: model.features(ops))
             return name, scores, ops_a, ops_b, None, (feats(name, ops_a), feats(name, ops_b))

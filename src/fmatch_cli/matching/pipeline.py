@@ -25,7 +25,7 @@ import torch
 
 from ..errors import FmatchError
 from ..fmaps import axiomatic
-from ..fmaps.confidence import map_confidence
+from ..fmaps.confidence import map_confidence, part_confidence
 from ..fmaps.maps import searches_subset, to_original
 from ..geometry.pose import CANDIDATES, up_name
 from ..memory import reuse_freed_blocks
@@ -259,9 +259,10 @@ def choose_model(state: PairState, m: Matcher) -> PairState:
     name, scores, state.a.ops, state.b.ops, pose, state.trained_features = pick_model(
         models, state.a.ops, state.b.ops, state.diag_a, any_up_a=any_up, sample=s.model_choice.sample,
         evals=(state.a.spectral.evals, state.b.spectral.evals), eigenvalues=s.model_choice.eigenvalues,
-        features=trained)
-    if scores is not None and len(scores) > 1:  # spectral distances (whole shapes) or losses (a partial A)
-        info["model_distances" if state.diag_a is None else "model_losses"] = scores
+        features=trained, by_template=s.model_choice.partial_by_template)
+    if scores is not None and len(scores) > 1:  # spectral distances, or losses (a partial A chosen by loss)
+        by_loss = state.diag_a is not None and not s.model_choice.partial_by_template
+        info["model_losses" if by_loss else "model_distances"] = scores
     info["model"] = state.model_name = name
     state.model = models[name]
     if pose is not None:  # the principal-axis frames the model matched in (pose.CANDIDATES)
@@ -296,21 +297,22 @@ REPORTED_OPTIONS = ("refine", "feature_weight", "bijective", "sinkhorn", "coord_
 
 def features(state: PairState, m: Matcher) -> PairState:
     """The network's features of both shapes: of the trained weights (from choose_model's pass
-    where it made one) with --tta 0 and where the TTA rule reads their map first (a full pair
-    with the confidence test; a part with the rigid registration), else of the weights adapted
-    by the rule or by a fixed number of steps."""
+    where it made one) with --tta 0, for a part without tta.partial_adapt, and where the TTA
+    rule reads their map first (a full pair with the confidence test; a part with the rigid
+    registration), else of the weights adapted by the rule or by a fixed number of steps."""
     t = m.settings.tta
     state.test_first = m.tta == "auto" and bool(m.settings.partial.rigid if state.partial
                                                  else t.confident is not None)
     ops_a, ops_b = state.a.ops, state.b.ops
-    if state.test_first or m.tta == 0:
+    kept_part = m.tta == "auto" and bool(state.partial) and not t.partial_adapt  # a part is never adapted
+    if state.test_first or m.tta == 0 or kept_part:
         if state.trained_features is not None:  # computed by choose_model: the same forward pass
             state.F_a, state.F_b = state.trained_features
         else:
             state.F_a = m.trained_features(state.model_name, state.a, ops_a)
             state.F_b = m.trained_features(state.model_name, state.b, ops_b)
-        if m.tta == 0:
-            state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="fixed")
+        if m.tta == 0 or (kept_part and not state.test_first):
+            state.tta_info = dict(tta_steps=0, tta_scope=None, tta_stop="fixed" if m.tta == 0 else "partial")
     elif m.tta == "auto":
         state.model, (state.F_a, state.F_b), state.tta_info = adaptive_tta(state.model, ops_a, ops_b, t,
                                                                             partial_a=state.diag_a)
@@ -352,10 +354,18 @@ def reverse_map(state: PairState, m: Matcher) -> PairState:
 
 
 def confidence(state: PairState, m: Matcher) -> PairState:
-    """The map's confidence and residuals (confidence.py), with the offset of the model that made it."""
+    """The map's confidence and residuals (confidence.py), with the offset of the model that made
+    it; a partial A's from its own residuals (part_confidence)."""
+    p2p_ab, made_by = state.p2p_ab.cpu().numpy(), "zoomout" if m.method == "zoomout" else state.model_name
+    if state.partial:  # its own residuals and model (confidence.part_confidence)
+        p = m.settings.partial
+        distortion = map_distortions(state.a.spectral, state.b.spectral, [p2p_ab], p.distortion_sources,
+                                     partial=True, neighbours=p.graph_neighbours)[0]
+        state.confident = part_confidence(state.a.spectral, state.b.spectral, p2p_ab, state.area_ratio,
+                                          distortion, m.settings.confidence, model=made_by)
+        return state
     p2p_ba = None if state.p2p_ba is None else state.p2p_ba.cpu().numpy()
-    made_by = "zoomout" if m.method == "zoomout" else state.model_name
-    state.confident = map_confidence(state.a.spectral, state.b.spectral, state.p2p_ab.cpu().numpy(), p2p_ba,
+    state.confident = map_confidence(state.a.spectral, state.b.spectral, p2p_ab, p2p_ba,
                                      m.settings.confidence, model=made_by)
     return state
 
@@ -365,17 +375,19 @@ MAP_STAGES = (network_map, place_part, reverse_map, confidence)
 
 def adapt(state: PairState, m: Matcher) -> PairState:
     """Where the TTA rule read the trained weights' map first: keep it where it is confident (a
-    full pair), placed (a part), or doubtful but made by a model outside tta.doubtful_models
-    (its name, or a checkpoint's file stem; written with the warning); else adapt the model (adaptive_tta), map again (MAP_STAGES) and,
-    for a full pair with tta.select, keep the less distorted of the two maps. An adapted full
-    pair reports the lower of the two maps' confidences: adaptation lowers the residuals it is
-    trained on whether or not the map improves. Then the info of the adaptation, the map
+    full pair), placed (a part; any part without tta.partial_adapt), or doubtful but made by a
+    model outside tta.doubtful_models (its name, or a checkpoint's file stem; written with the
+    warning); else adapt the model (adaptive_tta), map again (MAP_STAGES) and, for a full pair
+    with tta.select, keep the less distorted of the two maps. An adapted full pair reports the
+    lower of the two maps' confidences: adaptation lowers the residuals it is trained on whether
+    or not the map improves. Then the info of the adaptation, the map
     options and the model's lambda and gamma."""
     t, info = m.settings.tta, state.info
     if state.test_first:
         if state.partial:
-            keep = info["rigid"]["used"] or info.get("anchored", {}).get("used", False)
-            stop = "rigid" if info["rigid"]["used"] else "anchored"
+            rigid, anchored = info["rigid"]["used"], (info.get("anchored") or {}).get("used", False)
+            keep = rigid or anchored or not t.partial_adapt
+            stop = "rigid" if rigid else "anchored" if anchored else "partial"
         else:
             info["tta_confidence_first"] = state.confident["confidence"]
             keep, stop = state.confident["confidence"] >= t.confident, "confident"
