@@ -116,6 +116,7 @@ class PartialSettings:
     anchored_distortion: float = 0.5   # kept where its distortion is under this times the network map's; [parts-val]
     anchored_orientation: float = 0.25  # ... and under this share of A turns over; [parts-val]
     anchored_spread: int = 32      # a kept map matched again from this many anchors over all of A (0: not); [parts-val]
+    anchored_confidence: bool = True  # ... then kept at a partial confidence >= the network map's; [posed-parts-val]
     anchored_zoom: list = field(default_factory=lambda: [20, 100])  # then one-way ZoomOut from/to; [parts-val]
     anchors: int = 16              # anchors on the placed piece; [parts-val]
     piece_distance: float = 1.0    # a point within this many B spacings of B belongs to the piece; [parts-val]

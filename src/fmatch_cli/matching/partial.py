@@ -91,9 +91,11 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
     starts), where its geodesic distortion is below cfg.anchored_distortion times p2p_ab's and it
     turns over less than cfg.anchored_orientation of A; a kept map is matched again from
     cfg.anchored_spread anchors spread over all of A (anchors.spread_map) and smoothed
-    (smoothed); else None. The piece's fit is searched again from cfg.anchored_positions places
-    over B, and that fit's map replaces the first where its residual and its distortion are both
-    lower. info["anchored"] says what happened."""
+    (smoothed), and with cfg.anchored_confidence kept only where the part's confidence
+    (confidence.partial_score) of it is at least p2p_ab's; else None. The piece's fit is
+    searched again from cfg.anchored_positions places over B, and that fit's map replaces the
+    first where its residual and its distortion are both lower. info["anchored"] says what
+    happened."""
     G_a = edge_graph(X_a, shape_a.faces, cfg.graph_neighbours)
     G_b = edge_graph(X_b, shape_b.faces, cfg.graph_neighbours)
     distortion_ab = distortion_of(X_a, G_a, G_b, cfg.distortion_sources)
@@ -112,14 +114,22 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
     before = distortion_ab(p2p_ab)
     turned = confidence.orientation(X_a, shape_a.faces, X_b, shape_b.faces, anchored)
     used = distortion < cfg.anchored_distortion * before and (turned is None or turned < cfg.anchored_orientation)
-    spread = 0
+    spread, scores = 0, {}
     if used:
         anchored, spread = spread_map(X_a, anchored, G_a, G_b, keep=placed_piece(fit, G_a, cfg.piece_distance),
                                       spread=cfg.anchored_spread, cfg=cfg)
+        anchored = smoothed(anchored, shape_a, shape_b, cfg.anchored_zoom)
+        if cfg.anchored_confidence:  # the part's confidence of each map (confidence.partial_score)
+            ratio = (shape_b.scale / shape_a.scale) ** 2  # A's area over B's: 1 / scale^2 each
+            scores = {key: round(confidence.partial_score(confidence.partial_residuals(
+                shape_a, shape_b, p2p, ratio, d)), 4)
+                for key, p2p, d in (("confidence", anchored, distortion_ab(anchored)),
+                                    ("confidence_before", p2p_ab, before))}
+            used = scores["confidence"] >= scores["confidence_before"]
     info["anchored"] = dict(about, search=search, residual=round(fit.residual, 4), spread=spread,
                             distortion=round(distortion, 4), distortion_before=round(before, 4),
-                            orientation=None if turned is None else round(turned, 4), used=bool(used))
-    return smoothed(anchored, shape_a, shape_b, cfg.anchored_zoom) if used else None
+                            orientation=None if turned is None else round(turned, 4), **scores, used=bool(used))
+    return anchored if used else None
 
 
 def smoothed(p2p_ab: np.ndarray, shape_a, shape_b, zoom=DEFAULTS.partial.anchored_zoom) -> np.ndarray:
