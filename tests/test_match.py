@@ -461,6 +461,9 @@ class TestShippedModel(unittest.TestCase):
                 errs[anchored] = np.linalg.norm(v_b[res.p2p_ab] - v_b[used], axis=1).mean()
                 if anchored:
                     self.assertTrue(res.info["anchored"]["used"])
+                    # kept where the part's confidence of it is at least the network map's
+                    about = res.info["anchored"]
+                    self.assertGreaterEqual(about["confidence"], about["confidence_before"])
                     self.assertEqual((res.info["tta_steps"], res.info["tta_stop"]), (0, "anchored"))
                 else:
                     self.assertNotIn("anchored", res.info)
