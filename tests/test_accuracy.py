@@ -58,7 +58,7 @@ GROUPS = {
         ("holes_cat_shape_1", "cat", 0.138),  # 0
         ("holes_david_shape_2", "david", 2.487),  # 5: anchored map
         ("holes_michael_shape_2", "michael", 3.745),  # 11
-        ("holes_victoria_shape_1", "victoria", 34.123),  # 12: faust_partial (the animal model: 27.43)
+        ("holes_victoria_shape_1", "victoria", 6.723),  # 12: faust_partial, anchored map
     ]),
     "zoomout_faust": ("zoomout", [
         ("tr_reg_081", "tr_reg_085", 1.673),  # 22
