@@ -44,19 +44,13 @@ sys.path.insert(0, HERE)
 
 from accuracy import cpu_name, git_commit  # noqa: E402
 from coverage import write_off  # noqa: E402
+from partial_val import training_names  # noqa: E402
 
 SEED = 37037
 CUT_BANDS = ((0.5, 0.65), (0.65, 0.8))            # shares of the area a cut keeps, by pair parity
 HOLE_BANDS = (((4, 5), (0.65, 0.75)), ((6, 7), (0.75, 0.85)))  # (hole counts, shares kept)
 NEAR_CUT_BANDS = ((0.85, 0.92), (0.9, 0.97))      # --near: parts that keep nearly all of X
 NEAR_HOLE_BANDS = (((1, 2), (0.85, 0.92)), ((2, 3), (0.9, 0.97)))
-
-
-def training_names(data, ds):
-    if ds == "faust":
-        return [f"tr_reg_{i:03d}" for i in range(80)]
-    with open(os.path.join(data, "SMAL_r", "train.txt")) as fh:
-        return [ln.strip() for ln in fh if ln.strip()]
 
 
 def pick_pair(rng, names, ds, i, n_pairs):
@@ -128,7 +122,6 @@ def _init(tta, values):
 
 def score(part):
     """One part's row: error, coverage IoU, confidence, what the pipeline decided, seconds."""
-    from fmatch_cli.evaluate import geodesic_errors
     from fmatch_cli.io.mesh import load_mesh
     from fmatch_cli.matching.coverage import coverage_mask, region_iou, vertex_areas
 
@@ -138,8 +131,8 @@ def score(part):
     if part.get("maps"):
         save_map(os.path.join(part["maps"], part["name"] + ".npy"), res.p2p_ab)
     mb = load_mesh(part["b"])
-    verts, faces = mb.vertices[mb.to_cleaned], mb.kept[mb.faces]   # B in its file's numbering
-    err = 100 * float(geodesic_errors(verts, faces, res.p2p_ab, part["gt_a"], part["gt_b"]).mean())
+    verts, faces = file_numbering(mb)
+    err = part_error(mb, res.p2p_ab, part)
     iou = None
     if res.coverage_b is not None:
         areas = vertex_areas(verts, faces)
@@ -147,13 +140,27 @@ def score(part):
         iou = 0.5 * (region_iou(res.coverage_b, truth, areas) + region_iou(~res.coverage_b, ~truth, areas))
     info = res.info
     return dict(name=part["name"], set=part["set"], target=part["target"], kind=part["kind"], y=part["y"],
-                keep=part["keep"], vertices=part["vertices"], error=round(err, 3),
+                keep=part["keep"], vertices=part["vertices"], error=err,
                 iou=None if iou is None else round(iou, 4), confidence=round(float(res.confidence), 3),
                 partial=info.get("partial"), model=info.get("model"),
                 rigid=(info.get("rigid") or {}).get("used"), anchored=(info.get("anchored") or {}).get("used"),
                 placement=dict(rigid=info.get("rigid"), anchored=info.get("anchored")),
                 tta_steps=info.get("tta_steps"), residuals=info.get("residuals"),
                 area_ratio=info.get("area_ratio"), seconds=round(seconds, 2))
+
+
+def file_numbering(mesh):
+    """(vertices, faces) of a loaded mesh in its file's vertex numbering."""
+    return mesh.vertices[mesh.to_cleaned], mesh.kept[mesh.faces]
+
+
+def part_error(mesh_b, p2p_ab, part) -> float:
+    """Mean geodesic error x100 on B (rounded to 3 places) of a part's map p2p_ab (file
+    numbering) over the ground-truth points the part keeps."""
+    from fmatch_cli.evaluate import geodesic_errors
+
+    verts, faces = file_numbering(mesh_b)
+    return round(100 * float(geodesic_errors(verts, faces, p2p_ab, part["gt_a"], part["gt_b"]).mean()), 3)
 
 
 def save_map(path, p2p_ab):

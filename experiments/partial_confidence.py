@@ -30,8 +30,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "bench"))
 
 from confidence import BAD_ERROR, fit_logistic, rule_counts  # noqa: E402
-from posed_parts import _done_rows, posed_parts  # noqa: E402
-
+from accuracy import spearman  # noqa: E402
+from posed_parts import _done_rows, file_numbering, part_error, posed_parts  # noqa: E402
 
 
 def candidates(mesh_a, shape_a, mesh_b, shape_b, p2p_ab_file, area_ratio):
@@ -54,7 +54,7 @@ def mirrored(data, part, mesh_b, p2p_ab):
 
     corres = os.path.join(data, "FAUST_r", "corres", part["y"])
     gt, sym = read_vertex_list(corres + ".vts"), read_vertex_list(corres + ".sym.vts")
-    verts = mesh_b.vertices[mesh_b.to_cleaned]      # file numbering
+    verts = file_numbering(mesh_b)[0]
     nearest = cKDTree(verts[gt]).query(verts)[1]
     return sym[nearest][p2p_ab]
 
@@ -64,16 +64,8 @@ def dense_truth(mesh_a, part):
     ground-truth vertex."""
     from scipy.spatial import cKDTree
 
-    verts = mesh_a.vertices[mesh_a.to_cleaned]      # file numbering
+    verts = file_numbering(mesh_a)[0]
     return part["gt_b"][cKDTree(verts[part["gt_a"]]).query(verts)[1]]
-
-
-def part_error(mesh_b, p2p_ab, part):
-    """Mean geodesic error x100 of a part's map (file numbering), as bench/posed_parts.py scores."""
-    from fmatch_cli.evaluate import geodesic_errors
-
-    verts, faces = mesh_b.vertices[mesh_b.to_cleaned], mesh_b.kept[mesh_b.faces]
-    return round(100 * float(geodesic_errors(verts, faces, p2p_ab, part["gt_a"], part["gt_b"]).mean()), 3)
 
 
 def design(rows, use):
@@ -96,8 +88,7 @@ def fit_and_check(fit_path, check_path, use, bad_weight):
         err = np.array([r["error"] for r in rows])
         conf = 1 / (1 + np.exp(-(b + design(rows, use) @ w)))
         order = np.argsort(conf)
-        rho = np.corrcoef(np.argsort(order), np.argsort(np.argsort(err)))[0, 1]
-        print(f"{name}: Spearman {-rho:.3f}; {rule_counts(err, conf)}")
+        print(f"{name}: Spearman(confidence, error) {spearman(list(conf), list(err)):.3f}; {rule_counts(err, conf)}")
         for i in order[::-1][:6]:
             print(f"   {rows[i]['name']}: confidence {conf[i]:.3f}, error {err[i]:.2f}")
         bad = [i for i in range(len(err)) if err[i] > BAD_ERROR and conf[i] >= 0.3]

@@ -91,7 +91,8 @@ def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, 
 
 def partial_count(k: int, area_ratio: float) -> int:
     """How many of a part's first k eigenfunctions correspond to the full shape's first k: about
-    k * area_ratio by Weyl's law (nn.losses.partial_diag, the slope of Rodola et al. 2017)."""
+    k * area_ratio by Weyl's law (the slope of Rodola et al. 2017; also nn.losses.partial_diag's
+    target)."""
     return max(1, min(k, int(round(k * area_ratio))))
 
 

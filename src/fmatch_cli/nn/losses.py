@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..fmaps.confidence import partial_count
+
 TAU = 0.07
 DEFAULT_WEIGHTS = dict(bij=1.0, orth=1.0, couple=1.0, contrast=10.0, dirichlet=0.0)
 
@@ -78,7 +80,7 @@ def partial_diag(k: int, area_ratio: float) -> torch.Tensor:
     shape's area: by Weyl's law its first k eigenfunctions reach about k * area_ratio of
     the full shape's (the slope of Rodola et al. 2017); 1 there, 0 beyond."""
     d = torch.zeros(k)
-    d[:max(1, min(k, int(round(k * area_ratio))))] = 1.0
+    d[:partial_count(k, area_ratio)] = 1.0
     return d
 
 
