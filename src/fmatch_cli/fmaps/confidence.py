@@ -32,6 +32,7 @@ import math
 import numpy as np
 
 from ..settings import DEFAULTS, ConfidenceSettings
+from ..spectral.basis import partial_count, vertex_normals
 
 NAMES = ("orthogonality", "area", "bijectivity", "orientation")  # the residuals, in the model's order
 PARTIAL_NAMES = ("slanted", "excess", "orientation", "distortion")  # a partial A's (partial_residuals)
@@ -64,8 +65,6 @@ def orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab) -> float | None:
     on B faces against B's surface normal there; None without faces on either shape."""
     if len(faces_a) == 0 or len(faces_b) == 0:
         return None
-    from ..spectral.basis import vertex_normals
-
     normals_b = vertex_normals(xyz_b, faces_b)
     fa = np.asarray(faces_a)
     area_a = 0.5 * np.linalg.norm(np.cross(xyz_a[fa[:, 1]] - xyz_a[fa[:, 0]], xyz_a[fa[:, 2]] - xyz_a[fa[:, 0]]), axis=1)
@@ -87,13 +86,6 @@ def residuals(xyz_a, faces_a, mass_a, evecs_a, xyz_b, faces_b, mass_b, evecs_b, 
                 area=area_distortion(mass_a, mass_b, p2p_ab),
                 bijectivity=None if p2p_ba is None else bijectivity(xyz_a, mass_a, p2p_ab, np.asarray(p2p_ba)),
                 orientation=orientation(xyz_a, faces_a, xyz_b, faces_b, p2p_ab))
-
-
-def partial_count(k: int, area_ratio: float) -> int:
-    """How many of a part's first k eigenfunctions correspond to the full shape's first k: about
-    k * area_ratio by Weyl's law (the slope of Rodola et al. 2017; also nn.losses.partial_diag's
-    target)."""
-    return max(1, min(k, int(round(k * area_ratio))))
 
 
 def slanted(evecs_a, mass_a, evecs_b, p2p_ab, area_ratio: float, k: int = _S.k_ortho) -> float:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..fmaps.confidence import partial_count
+from ..spectral.basis import partial_count
 
 TAU = 0.07
 DEFAULT_WEIGHTS = dict(bij=1.0, orth=1.0, couple=1.0, contrast=10.0, dirichlet=0.0)

@@ -426,6 +426,13 @@ def gradient_operators(vertices, faces, eps=1e-5):
     return gx, gy
 
 
+def partial_count(k: int, area_ratio: float) -> int:
+    """How many of a part's first k eigenfunctions correspond to the full shape's first k: about
+    k * area_ratio by Weyl's law (the slope of Rodola et al. 2017; nn.losses.partial_diag's
+    target and fmaps.confidence.slanted's diagonal)."""
+    return max(1, min(k, int(round(k * area_ratio))))
+
+
 def wks(evals, evecs, n_descr=N_WKS, n_eig=128, variance=6.0, mass=None):
     """Wave kernel signature (n, n_descr) from the first n_eig eigenpairs (Aubry et al. 2011,
     log-energy grid as in URSSM); the (near-)zero eigenvalues of constant / piecewise-constant
