@@ -465,6 +465,11 @@ class TestShippedModel(unittest.TestCase):
                     about = res.info["anchored"]
                     self.assertGreaterEqual(about["confidence"], about["confidence_before"])
                     self.assertEqual((res.info["tta_steps"], res.info["tta_stop"]), (0, "anchored"))
+                    # scored with the matcher's confidence settings, not the defaults
+                    p = DEFAULTS.confidence.partial
+                    lower = DEFAULTS.replace(**{"confidence.partial": dict(p, intercept=p["intercept"] - 3.0)})
+                    again = Matcher(cache_dir=os.path.join(d, "c"), settings=lower, tta=0).match(a, b).info
+                    self.assertLess(again["anchored"]["confidence"], about["confidence"])
                 else:
                     self.assertNotIn("anchored", res.info)
             # the part as a point cloud: a k-nearest graph for the distances, no orientation check

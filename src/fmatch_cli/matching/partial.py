@@ -15,7 +15,7 @@ from ..fmaps import confidence
 from ..fmaps.maps import p2p_to_fmap, zoomout
 from ..geometry.graphs import edge_graph
 from ..geometry.rigid import map_starts, position_starts, register_part, turn_starts
-from ..settings import DEFAULTS, PartialSettings
+from ..settings import DEFAULTS, ConfidenceSettings, PartialSettings
 from .anchors import anchored_map, distortion_of, placed_piece, spread_map
 from .network_map import network_p2p
 
@@ -64,12 +64,14 @@ def map_distortions(shape_a, shape_b, maps, sources: int = DEFAULTS.partial.dist
     return [distortion_ab(p2p) for p2p in maps]
 
 
-def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSettings = DEFAULTS.partial):
+def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSettings = DEFAULTS.partial,
+           scoring: tuple[ConfidenceSettings, float] | None = None):
     """(fit, anchored): the rigid.RigidFit that places A (file_frame_of) on B (rigid.register_part
     from the map p2p_ab's starts, the cube's rotations only where these leave A off B, and the
     cube's turns at cfg.rigid_positions places over B where the rotations do too), or None where
     its residual is not below cfg.rigid_residual; then (fit None) the anchored map of
-    anchored_part from the same starts, or None. info["rigid"] says what happened."""
+    anchored_part from the same starts (scoring passed on), or None. info["rigid"] says what
+    happened."""
     X_a, X_b = file_frame_of(shape_a, shape_b), shape_b.vertices.astype(np.float64)
     starts, turns = map_starts(X_a, X_b, p2p_ab, shape_a.mass), turn_starts(X_a, X_b, p2p_ab)
     places = (position_starts(X_a, X_b, cfg.rigid_positions),) if cfg.rigid_positions else ()
@@ -80,11 +82,11 @@ def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSetting
         return fit, None
     if not cfg.anchored:
         return None, None
-    return None, anchored_part(X_a, X_b, dict(starts, **turns), shape_a, shape_b, p2p_ab, info, cfg)
+    return None, anchored_part(X_a, X_b, dict(starts, **turns), shape_a, shape_b, p2p_ab, info, cfg, scoring)
 
 
 def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, info: dict,
-                  cfg: PartialSettings = DEFAULTS.partial):
+                  cfg: PartialSettings = DEFAULTS.partial, scoring: tuple[ConfidenceSettings, float] | None = None):
     """(n_a,) the anchored map (anchors.anchored_map) of a partial A (points X_a in B's frame, B's
     X_b) that the rigid registration did not place, from A's largest piece placed on B
     (register_part trimmed to cfg.anchored_keep, from every one of the rigid registration's
@@ -92,7 +94,8 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
     turns over less than cfg.anchored_orientation of A; a kept map is matched again from
     cfg.anchored_spread anchors spread over all of A (anchors.spread_map) and smoothed
     (smoothed), and with cfg.anchored_confidence kept only where the part's confidence
-    (confidence.partial_score) of it is at least p2p_ab's; else None. The piece's fit is
+    (confidence.partial_score with scoring's settings and A's area over B's; default: DEFAULTS'
+    and the spectral scales' ratio) of it is at least p2p_ab's; else None. The piece's fit is
     searched again from cfg.anchored_positions places over B, and that fit's map replaces the
     first where its residual and its distortion are both lower. info["anchored"] says what
     happened."""
@@ -120,9 +123,9 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
                                       spread=cfg.anchored_spread, cfg=cfg)
         anchored = smoothed(anchored, shape_a, shape_b, cfg.anchored_zoom)
         if cfg.anchored_confidence:  # the part's confidence of each map (confidence.partial_score)
-            ratio = (shape_b.scale / shape_a.scale) ** 2  # A's area over B's: 1 / scale^2 each
+            conf, ratio = scoring or (DEFAULTS.confidence, (shape_b.scale / shape_a.scale) ** 2)  # 1 / scale^2
             scores = {key: round(confidence.partial_score(confidence.partial_residuals(
-                shape_a, shape_b, p2p, ratio, d)), 4)
+                shape_a, shape_b, p2p, ratio, d, conf.k_ortho), conf), 4)
                 for key, p2p, d in (("confidence", anchored, distortion_ab(anchored)),
                                     ("confidence_before", p2p_ab, before))}
             used = scores["confidence"] >= scores["confidence_before"]
@@ -154,12 +157,14 @@ def as_map(p2p_ab: np.ndarray, shape_a, shape_b, C_ba):
 
 
 def rigid_rematch(F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts: dict,
-                  info: dict, cfg: PartialSettings = DEFAULTS.partial):
+                  info: dict, cfg: PartialSettings = DEFAULTS.partial,
+                  scoring: tuple[ConfidenceSettings, float] | None = None):
     """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (placed), the
     map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
     cfg.rigid_weight; else the anchored map where it is kept (anchored_part); else the map as it
-    is. opts: network_p2p's options of the first map."""
-    fit, anchored = placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info, cfg)
+    is. opts: network_p2p's options of the first map; scoring: (confidence settings, A's area over
+    B's) for anchored_part's choice."""
+    fit, anchored = placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info, cfg, scoring)
     if fit is None:
         return (p2p_ab, C_ba) if anchored is None else as_map(anchored, shape_a, shape_b, C_ba)
     moved_a = fit.apply(file_frame_of(shape_a, shape_b))

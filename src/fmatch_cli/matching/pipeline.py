@@ -340,7 +340,7 @@ def place_part(state: PairState, m: Matcher) -> PairState:
             state.p2p_ab, state.C_ba = rigid_rematch(
                 state.F_a, state.F_b, state.a.ops, state.b.ops, state.a.spectral, state.b.spectral, state.a.mesh,
                 state.b.mesh, state.p2p_ab, state.C_ba, state.map_opts, state.info,
-                m.settings.partial)
+                m.settings.partial, scoring=(m.settings.confidence, state.area_ratio))
     return state
 
 
@@ -432,7 +432,8 @@ def axiomatic_map(state: PairState, m: Matcher) -> PairState:
     state.p2p_ab, state.p2p_ba, state.C_ba = (torch.as_tensor(x) for x in (p2p_ab, p2p_ba, C_ba))
     state.info.update(solved)
     if state.partial and m.settings.partial.rigid:
-        fit, anchored = placed(shape_a, shape_b, state.p2p_ab.numpy(), state.info, m.settings.partial)
+        fit, anchored = placed(shape_a, shape_b, state.p2p_ab.numpy(), state.info, m.settings.partial,
+                               scoring=(m.settings.confidence, state.area_ratio))
         chosen = fit.nearest if fit is not None else anchored
         if chosen is not None:
             state.p2p_ab, state.C_ba = as_map(chosen, shape_a, shape_b, state.C_ba)
