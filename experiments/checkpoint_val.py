@@ -1,0 +1,60 @@
+"""Each checkpoint's error on validation pairs of training shapes, per pair and per pairs file:
+the map `fmatch match --model CHECKPOINT --tta 0` writes (the default refinement, no adaptation).
+
+    FMATCH_DATA=... python experiments/checkpoint_val.py --folder runs/faust_rm \
+        --pairs runs/val_train.txt runs/faust_rm/val_remade.txt \
+        --checkpoint stage5=src/fmatch_cli/models/faust.pt --checkpoint h5=runs/faust_h5.pt [--out FILE]
+
+FOLDER holds off/NAME.off and corres/NAME.vts for every name of the pairs files (bench/remade_val.py
+writes one: links to the FAUST_r training shapes and the remade ones). Rows go to
+experiments/results/checkpoint_val.json under "LABEL PAIRS-FILE-STEM" (kept across runs).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.join(HERE, "..", "src"), os.path.join(HERE, "..", "bench")]
+
+from accuracy import git_commit, run  # noqa: E402
+from fmatch_cli.io.map_files import read_pairs  # noqa: E402
+from fmatch_cli.matching import Matcher  # noqa: E402
+
+
+def folder_pairs(folder: str, path: str) -> list:
+    """[(mesh_a, mesh_b, gt_a, gt_b)] of a pairs file's names in folder's off/ and corres/."""
+    return [tuple(os.path.join(folder, sub, n + ext) for sub, n, ext in
+                  (("off", a, ".off"), ("off", b, ".off"), ("corres", a, ".vts"), ("corres", b, ".vts")))
+            for a, b in read_pairs(path)]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--folder", required=True)
+    ap.add_argument("--pairs", nargs="+", required=True)
+    ap.add_argument("--checkpoint", action="append", required=True, metavar="LABEL=PATH")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "checkpoint_val.json"))
+    ap.add_argument("--cache-dir", default=None)
+    args = ap.parse_args()
+    results = json.load(open(args.out)) if os.path.exists(args.out) else {}
+    for item in args.checkpoint:
+        label, path = item.split("=", 1)
+        matcher = Matcher(model=path, tta=0, cache_dir=args.cache_dir)
+        for pf in args.pairs:
+            key = f"{label} {os.path.splitext(os.path.basename(pf))[0]}"
+            row = run(matcher, folder_pairs(args.folder, pf), key, progress=False)
+            results[key] = dict(checkpoint=os.path.basename(path), pairs_file=os.path.basename(pf), error=row["error"],
+                                per_pair=[round(e, 4) for e in row["per_pair"]], confidence=row["confidence"],
+                                median_seconds=row["median_seconds"], commit=git_commit())
+            print(f"{key}: {row['error']:.3f} ({row['pairs']} pairs; worst {max(row['per_pair']):.2f})", flush=True)
+            tmp = args.out + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump(results, f, indent=1)
+            os.replace(tmp, args.out)
+
+
+if __name__ == "__main__":
+    main()
