@@ -38,10 +38,10 @@ MARGIN_FACTOR, MARGIN_ADD = 1.10, 0.2
 # (shrec_cuts, shrec_holes), --model faust_partial and --tta 0 (shrec_holes).
 GROUPS = {
     "faust": ("network", [
-        ("tr_reg_080", "tr_reg_087", 2.237),  # 6
-        ("tr_reg_080", "tr_reg_097", 2.402),  # 16
-        ("tr_reg_081", "tr_reg_087", 2.256),  # 24
-        ("tr_reg_081", "tr_reg_090", 1.402),  # 27
+        ("tr_reg_080", "tr_reg_087", 2.169),  # 6
+        ("tr_reg_080", "tr_reg_097", 2.347),  # 16
+        ("tr_reg_081", "tr_reg_087", 2.188),  # 24
+        ("tr_reg_081", "tr_reg_090", 1.398),  # 27
     ]),
     "smal": ("network", [
         ("00028740_ferrari", "muybridge_071_04", 1.082),  # 10
