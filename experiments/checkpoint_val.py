@@ -19,16 +19,9 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.join(HERE, "..", "src"), os.path.join(HERE, "..", "bench")]
 
-from accuracy import git_commit, run  # noqa: E402
-from fmatch_cli.io.map_files import read_pairs  # noqa: E402
+from accuracy import _write_json, git_commit, run  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
-
-
-def folder_pairs(folder: str, path: str) -> list:
-    """[(mesh_a, mesh_b, gt_a, gt_b)] of a pairs file's names in folder's off/ and corres/."""
-    return [tuple(os.path.join(folder, sub, n + ext) for sub, n, ext in
-                  (("off", a, ".off"), ("off", b, ".off"), ("corres", a, ".vts"), ("corres", b, ".vts")))
-            for a, b in read_pairs(path)]
+from fmatch_cli.train.trainer import validation_pairs  # noqa: E402
 
 
 def main():
@@ -45,15 +38,12 @@ def main():
         matcher = Matcher(model=path, tta=0, cache_dir=args.cache_dir)
         for pf in args.pairs:
             key = f"{label} {os.path.splitext(os.path.basename(pf))[0]}"
-            row = run(matcher, folder_pairs(args.folder, pf), key, progress=False)
+            row = run(matcher, validation_pairs(args.folder, pf), key, progress=False)
             results[key] = dict(checkpoint=os.path.basename(path), pairs_file=os.path.basename(pf), error=row["error"],
                                 per_pair=[round(e, 4) for e in row["per_pair"]], confidence=row["confidence"],
                                 median_seconds=row["median_seconds"], commit=git_commit())
             print(f"{key}: {row['error']:.3f} ({row['pairs']} pairs; worst {max(row['per_pair']):.2f})", flush=True)
-            tmp = args.out + ".tmp"
-            with open(tmp, "w") as f:
-                json.dump(results, f, indent=1)
-            os.replace(tmp, args.out)
+            _write_json(args.out, results)
 
 
 if __name__ == "__main__":

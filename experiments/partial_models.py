@@ -22,6 +22,7 @@ sys.path[:0] = [os.path.join(HERE, "..", "src"), os.path.join(HERE, "..", "bench
 import numpy as np  # noqa: E402
 
 import posed_parts as pp  # noqa: E402
+from accuracy import _write_json  # noqa: E402
 from fmatch_cli.geometry.pose import CANDIDATES, principal_frames  # noqa: E402
 from fmatch_cli.io.mesh import load_mesh  # noqa: E402
 from fmatch_cli.matching import Matcher  # noqa: E402
@@ -83,9 +84,7 @@ def main():
     print(json.dumps(summary))
     results = json.load(open(args.out)) if os.path.exists(args.out) else {}
     results[f"{args.dataset} {args.seed}"] = dict(summary=summary, rows=rows)
-    with open(args.out + ".tmp", "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(args.out + ".tmp", args.out)
+    _write_json(args.out, results)
 
 
 if __name__ == "__main__":

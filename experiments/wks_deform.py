@@ -21,7 +21,7 @@ sys.path[:0] = [os.path.join(HERE, "..", "src"), os.path.join(HERE, "..", "bench
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from accuracy import val_pairs  # noqa: E402
+from accuracy import _write_json, val_pairs  # noqa: E402
 from fmatch_cli.geometry.rigid import kabsch  # noqa: E402
 from fmatch_cli.evaluate import GeodesicDistances, geodesic_errors  # noqa: E402
 from fmatch_cli.fmaps.maps import to_original  # noqa: E402
@@ -76,9 +76,7 @@ def main():
     print(f"mean {d.mean():.4f} -> {f.mean():.4f} over {len(rows)} pairs; better {int((f < d).sum())}")
     results = json.load(open(args.out)) if os.path.exists(args.out) else {}
     results[args.stages] = results.get(args.stages, []) + rows
-    with open(args.out + ".tmp", "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(args.out + ".tmp", args.out)
+    _write_json(args.out, results)
 
 
 if __name__ == "__main__":

@@ -64,8 +64,8 @@ def map_distortions(shape_a, shape_b, maps, sources: int = DEFAULTS.partial.dist
     return [distortion_ab(p2p) for p2p in maps]
 
 
-def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSettings = DEFAULTS.partial,
-           scoring: tuple[ConfidenceSettings, float] | None = None):
+def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSettings = DEFAULTS.partial, *,
+           scoring: tuple[ConfidenceSettings, float]):
     """(fit, anchored): the rigid.RigidFit that places A (file_frame_of) on B (rigid.register_part
     from the map p2p_ab's starts, the cube's rotations only where these leave A off B, and the
     cube's turns at cfg.rigid_positions places over B where the rotations do too), or None where
@@ -82,11 +82,11 @@ def placed(shape_a, shape_b, p2p_ab: np.ndarray, info: dict, cfg: PartialSetting
         return fit, None
     if not cfg.anchored:
         return None, None
-    return None, anchored_part(X_a, X_b, dict(starts, **turns), shape_a, shape_b, p2p_ab, info, cfg, scoring)
+    return None, anchored_part(X_a, X_b, dict(starts, **turns), shape_a, shape_b, p2p_ab, info, cfg, scoring=scoring)
 
 
 def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, info: dict,
-                  cfg: PartialSettings = DEFAULTS.partial, scoring: tuple[ConfidenceSettings, float] | None = None):
+                  cfg: PartialSettings = DEFAULTS.partial, *, scoring: tuple[ConfidenceSettings, float]):
     """(n_a,) the anchored map (anchors.anchored_map) of a partial A (points X_a in B's frame, B's
     X_b) that the rigid registration did not place, from A's largest piece placed on B
     (register_part trimmed to cfg.anchored_keep, from every one of the rigid registration's
@@ -94,8 +94,8 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
     turns over less than cfg.anchored_orientation of A; a kept map is matched again from
     cfg.anchored_spread anchors spread over all of A (anchors.spread_map) and smoothed
     (smoothed), and with cfg.anchored_confidence kept only where the part's confidence
-    (confidence.partial_score with scoring's settings and A's area over B's; default: DEFAULTS'
-    and the spectral scales' ratio) of it is at least p2p_ab's; else None. The piece's fit is
+    (confidence.partial_score with scoring = (the matcher's confidence settings, A's area over
+    B's)) of it is at least p2p_ab's; else None. The piece's fit is
     searched again from cfg.anchored_positions places over B, and that fit's map replaces the
     first where its residual and its distortion are both lower. info["anchored"] says what
     happened."""
@@ -123,7 +123,7 @@ def anchored_part(X_a, X_b, starts: dict, shape_a, shape_b, p2p_ab: np.ndarray, 
                                       spread=cfg.anchored_spread, cfg=cfg)
         anchored = smoothed(anchored, shape_a, shape_b, cfg.anchored_zoom)
         if cfg.anchored_confidence:  # the part's confidence of each map (confidence.partial_score)
-            conf, ratio = scoring or (DEFAULTS.confidence, (shape_b.scale / shape_a.scale) ** 2)  # 1 / scale^2
+            conf, ratio = scoring
             scores = {key: round(confidence.partial_score(confidence.partial_residuals(
                 shape_a, shape_b, p2p, ratio, d, conf.k_ortho), conf), 4)
                 for key, p2p, d in (("confidence", anchored, distortion_ab(anchored)),
@@ -157,14 +157,14 @@ def as_map(p2p_ab: np.ndarray, shape_a, shape_b, C_ba):
 
 
 def rigid_rematch(F_a, F_b, ops_a, ops_b, shape_a, shape_b, mesh_a, mesh_b, p2p_ab, C_ba, opts: dict,
-                  info: dict, cfg: PartialSettings = DEFAULTS.partial,
-                  scoring: tuple[ConfidenceSettings, float] | None = None):
+                  info: dict, cfg: PartialSettings = DEFAULTS.partial, *,
+                  scoring: tuple[ConfidenceSettings, float]):
     """(p2p_ab, C_ba) of a partial A: where the rigid registration places A on B (placed), the
     map searched again with A's placed coordinates (in the frame ops_b.xyz is in) weighing
     cfg.rigid_weight; else the anchored map where it is kept (anchored_part); else the map as it
     is. opts: network_p2p's options of the first map; scoring: (confidence settings, A's area over
     B's) for anchored_part's choice."""
-    fit, anchored = placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info, cfg, scoring)
+    fit, anchored = placed(shape_a, shape_b, p2p_ab.cpu().numpy(), info, cfg, scoring=scoring)
     if fit is None:
         return (p2p_ab, C_ba) if anchored is None else as_map(anchored, shape_a, shape_b, C_ba)
     moved_a = fit.apply(file_frame_of(shape_a, shape_b))
