@@ -11,6 +11,7 @@ written as OBJ to a temporary folder (never into the repository).
 Each run is a fresh process (so peak memory, ru_maxrss, is that run's alone) doing what
 `fmatch preprocess FILE` does for one file with an empty cache: read + validate, the
 spectral stage, the cache write; then five cache hits (read + validate + cache load).
+Then five whole `fmatch preprocess FILE -q` processes on a cache hit, and five of `fmatch --help`.
 Reported: the median (and range) over the runs of the cold time, the per-stage split of
 the median run, the peak RSS, the median hit time. With --write the "## Preprocessing"
 section of BENCHMARKS.md is replaced (other sections are kept).
@@ -33,6 +34,7 @@ DEFAULT_MESH = os.path.join(REPO, "examples", "meshes", "full", "human_rest.obj"
 TARGETS = {"5k": 3.0, "200k": 120.0}  # seconds
 MEM_TARGET_MB = 4096
 HIT_TARGET = 0.2
+PROCESS_TARGET = 0.3  # a whole `fmatch preprocess -q` process on a hit, and `fmatch --help`
 
 
 NOTES = """\
@@ -130,6 +132,28 @@ def run_child(path, k, hits):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def process_seconds(args, runs=5) -> float:
+    """Median wall time of `python -m fmatch_cli ARGS` in a fresh process (start-up and imports
+    included), over `runs` runs."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "fmatch_cli", *args], capture_output=True, text=True, env=env)
+        times.append(time.perf_counter() - t)
+        if p.returncode != 0:
+            raise SystemExit(f"fmatch {' '.join(args)} failed:\n{p.stderr}")
+    return statistics.median(times)
+
+
+def process_hit(path, k) -> float:
+    """`process_seconds` of `fmatch preprocess PATH -q` on a cache hit (the entry written first)."""
+    with tempfile.TemporaryDirectory(prefix="fmatch-bench-cache-") as cache:
+        args = ["preprocess", path, "--k", str(k), "--cache-dir", cache, "-q"]
+        process_seconds(args, runs=1)
+        return process_seconds(args)
+
+
 def git_commit() -> str:
     """The repository's HEAD commit (short), named in the section's first line."""
     try:
@@ -203,17 +227,22 @@ def main():
             med = sorted(runs, key=lambda r: r["cold"])[len(runs) // 2]
             row = dict(size=name, vertices=nv, faces=nf, cold=statistics.median(cold), lo=min(cold),
                        hi=max(cold), rss=max(r["rss_mb"] for r in runs),
-                       hit=statistics.median(r["hit"] for r in runs), stages=med["stages"])
+                       hit=statistics.median(r["hit"] for r in runs), process_hit=process_hit(path, args.k),
+                       stages=med["stages"])
             rows.append(row)
             print(json.dumps(row), flush=True)
+    help_s = process_seconds(["--help"])
     lines = ["## Preprocessing", "",
              f"`{command}` ({time.strftime('%Y-%m-%d')}, commit {git_commit()}; {machine()}). One fresh process per run, "
              f"empty cache: read + validate + spectral stage (k={args.k}) + cache write, as "
              f"`fmatch preprocess FILE`; median of {args.runs} runs (range); peak RSS = ru_maxrss of "
-             "the run; cache hit = read + validate + load of the cached entry, median of 5 per run. "
+             "the run; cache hit = read + validate + load of the cached entry, median of 5 per run; "
+             "process hit = a whole `fmatch preprocess FILE -q` process on a cache hit (start-up and "
+             "imports included), median of 5. "
              "Meshes: the CC0 human (13k vertices) decimated (libigl) or midpoint-subdivided.", "",
-             "| mesh | vertices | faces | cold (s) | range (s) | peak RSS (MB) | cache hit (s) | target |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+             "| mesh | vertices | faces | cold (s) | range (s) | peak RSS (MB) | cache hit (s) | process hit (s) "
+             "| target |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
     for r in rows:
         goals = []
         if r["size"] in TARGETS:
@@ -222,8 +251,13 @@ def main():
             goals.append(f"RSS <= 4 GB: {'ok' if r['rss'] <= MEM_TARGET_MB else 'MISSED'}")
         if r["size"] == sizes[0]:
             goals.append(f"hit <= {HIT_TARGET:g} s: {'ok' if r['hit'] <= HIT_TARGET else 'MISSED'}")
+            goals.append(f"process hit <= {PROCESS_TARGET:g} s: "
+                         f"{'ok' if r['process_hit'] <= PROCESS_TARGET else 'MISSED'}")
         lines.append(f"| human_{r['size']} | {r['vertices']} | {r['faces']} | {r['cold']:.2f} | "
-                     f"{r['lo']:.2f}-{r['hi']:.2f} | {r['rss']:.0f} | {r['hit']:.3f} | {'; '.join(goals)} |")
+                     f"{r['lo']:.2f}-{r['hi']:.2f} | {r['rss']:.0f} | {r['hit']:.3f} | {r['process_hit']:.2f} | "
+                     f"{'; '.join(goals)} |")
+    lines += ["", f"`fmatch --help`, a whole process: {help_s:.2f} s (median of 5; target <= {PROCESS_TARGET:g} s: "
+              f"{'ok' if help_s <= PROCESS_TARGET else 'MISSED'})."]
     lines += ["", "Stage split of the median run (s):", "",
               "| mesh | " + " | ".join(rows[0]["stages"]) + " |",
               "| --- |" + " ---: |" * len(rows[0]["stages"])]

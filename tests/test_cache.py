@@ -127,8 +127,15 @@ def _corrupt_cases():
         arrays["evecs"] = arrays["evecs"][:-1]
         save_npz_atomic(p, arrays)
 
+    def sparse_indptr(p):
+        with np.load(p) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["grad_x_indptr"] = arrays["grad_x_indptr"][:-2]
+        save_npz_atomic(p, arrays)
+
     return dict(truncate=truncate, garbage=garbage, npy_magic=npy_magic, flip_bytes=flip_bytes, empty=empty,
-                other_version=other_version, missing_array=missing_array, wrong_shape=wrong_shape)
+                other_version=other_version, missing_array=missing_array, wrong_shape=wrong_shape,
+                sparse_indptr=sparse_indptr)
 
 
 CORRUPT = _corrupt_cases()
@@ -153,6 +160,23 @@ def test_corrupt_entry_is_detected_warned_once_and_recomputed(tmp_path, mesh, ca
     c.get(mesh, K)  # the entry was rewritten: a clean hit
     assert c.last_hit
     assert [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")] == []
+
+
+@pytest.mark.parametrize("case", ["truncate", "wrong_shape", "sparse_indptr"])
+def test_ensure_hits_misses_and_replaces_corrupt_entries(tmp_path, mesh, case):
+    """ensure (fmatch preprocess): False and an entry written on a miss, True on a hit (also for
+    fewer eigenpairs), False for more; a corrupt entry is warned about and rewritten."""
+    c = SpectralCache(str(tmp_path))
+    assert c.ensure(mesh, K) is False and os.path.exists(c.path_for(mesh))
+    assert c.ensure(mesh, K) is True and c.ensure(mesh, K - 5) is True
+    CORRUPT[case](c.path_for(mesh))
+    cache_mod._WARNED.clear()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert c.ensure(mesh, K) is False
+    assert any("corrupt" in str(w.message) for w in caught)
+    assert c.ensure(mesh, K) is True and c.get(mesh, K).k == K and c.last_hit
+    assert c.ensure(mesh, K + 5) is False and c.get(mesh, K + 5).k == K + 5
 
 
 def test_pickle_is_never_loaded(tmp_path, mesh):

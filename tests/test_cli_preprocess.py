@@ -25,6 +25,24 @@ def test_preprocess_examples_then_hit(tmp_path, example_paths):
     assert code == 0 and out.count("hit") == 2 and out.count("computed") == len(example_paths) - 2
 
 
+def test_cache_hit_imports_no_scipy_rich_or_torch(tmp_path, example_paths):
+    """A cache hit of `fmatch preprocess -q` reads the mesh and checks the entry without importing
+    scipy, rich or torch (it stays a fraction of a second)."""
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    assert run_cli("preprocess", example_paths[0], "--k", 30, "--cache-dir", cache, "-q")[0] == 0
+    argv = ["preprocess", str(example_paths[0]), "--k", "30", "--cache-dir", str(cache), "-q"]
+    code = ("import sys\nfrom fmatch_cli.cli import main\n"
+            f"try:\n    main({argv!r})\n"
+            "except SystemExit as e:\n    assert not e.code, e.code\n"
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'rich', 'torch', 'trimesh'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
 def test_parallel_jobs_match_serial(tmp_path, sphere):
     v, f = sphere
     files = [write_mesh(tmp_path / f"s{i}.off", v * [1, 1 + 0.1 * i, 1], f) for i in range(3)]

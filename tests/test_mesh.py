@@ -6,7 +6,7 @@ import pytest
 
 from conftest import grid, icosphere, write_bytes, write_mesh
 from fmatch_cli.errors import InputError
-from fmatch_cli.io.mesh import MESH_EXTENSIONS, fan_triangulate, find_meshes, load_mesh, validate
+from fmatch_cli.io.mesh import MESH_EXTENSIONS, components, fan_triangulate, find_meshes, load_mesh, validate
 
 V4 = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.5]], float)
 
@@ -201,3 +201,22 @@ def test_boundary_loops_and_the_longest_relative_to_the_area():
     holes = f[~np.isin(f, [0, 100]).any(1)]
     assert len(boundary_loops(v, *unique_edges(holes, len(v)))) == 2
 
+
+
+def test_components_match_scipy():
+    """components: the same count and labels as scipy's connected_components (labels in order of
+    each piece's lowest vertex), on random graphs with isolated vertices, loops and repeated edges."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(0)
+    for n, n_edges in [(1, 0), (5, 0), (7, 3), (50, 30), (200, 150), (300, 900)]:
+        edges = rng.integers(0, n, (n_edges, 2))
+        g = sp.coo_matrix((np.ones(n_edges), (edges[:, 0], edges[:, 1])), shape=(n, n))
+        count, labels = components(n, edges)
+        ref_count, ref_labels = connected_components(g, directed=False)
+        assert count == ref_count and np.array_equal(labels, ref_labels), (n, n_edges)
+    n = 5000  # one long path, its edges shuffled: many hooking rounds
+    path = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)[rng.permutation(n - 1)]
+    count, labels = components(n, path)
+    assert count == 1 and not labels.any()

@@ -81,13 +81,33 @@ class TTASteps(click.ParamType):
         return steps
 
 
+class _NoProgress:
+    """What `progress` gives when no bar would show: the calls a bar takes, doing nothing
+    (and importing no rich)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *args, **kw):
+        return 0
+
+    def update(self, *args, **kw):
+        pass
+
+
 def progress(quiet):
+    """A rich progress bar on stderr when it is a terminal and not --quiet."""
+    if quiet or not sys.stderr.isatty():
+        return _NoProgress()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     con = _console()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
-                    console=con, disable=quiet or not con.is_terminal, transient=False)
+                    console=con, disable=not con.is_terminal, transient=False)
 
 
 def gt_options(f):
@@ -140,34 +160,34 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
     error line per failed file go to stderr. Exit 3 when every file is bad input,
     5 when only some failed.
     """
-    from rich.console import Console
-    from rich.table import Table
-
     from .io.mesh import find_meshes
     from .spectral.preprocess import preprocess_files
 
     files = find_meshes(paths)
     if not files:
         raise FmatchError("no mesh files found in " + ", ".join(paths))
-    with progress(quiet or not sys.stderr.isatty()) as bar:
+    with progress(quiet) as bar:
         task = bar.add_task("preprocess", total=len(files), info="")
 
         def done(row):
             bar.update(task, advance=1, info=row["path"].split("/")[-1])
 
         rows = preprocess_files(files, k=k, cache_dir=cache_dir, jobs=jobs, on_done=done)
-    table = Table("mesh", "vertices", "faces", "seconds", "cache")
-    failed = []
+    failed = [r for r in rows if r["error"]]
     for r in rows:
         for w in r["warnings"]:
             _showwarning(w, None, None, None)
-        if r["error"]:
-            failed.append(r)
-            table.add_row(r["path"], "-", "-", f"{r['seconds']:.2f}", "error")
-        else:
-            table.add_row(r["path"], str(r["vertices"]), str(r["faces"]), f"{r['seconds']:.2f}",
-                          "hit" if r["hit"] else "computed")
     if not quiet:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table("mesh", "vertices", "faces", "seconds", "cache")
+        for r in rows:
+            if r["error"]:
+                table.add_row(r["path"], "-", "-", f"{r['seconds']:.2f}", "error")
+            else:
+                table.add_row(r["path"], str(r["vertices"]), str(r["faces"]), f"{r['seconds']:.2f}",
+                              "hit" if r["hit"] else "computed")
         out = Console()
         if not out.is_terminal:  # piped: wide enough that paths are never cut
             out = Console(width=max(100, max(len(r["path"]) for r in rows) + 60))

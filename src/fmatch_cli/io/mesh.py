@@ -606,12 +606,31 @@ def unique_edges(faces, n):
 
 
 def components(n, edges):
-    """(count, labels (n,)) of the connected pieces of the graph with undirected edges (E, 2)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    """(count, labels (n,)) of the connected pieces of the graph with undirected edges (E, 2).
 
-    g = sp.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    return connected_components(g, directed=False)
+    Labels are numbered by each piece's lowest vertex, as scipy's connected_components
+    numbers them. Plain numpy (min-label hooking and pointer jumping, O(E) a round, a few
+    rounds), so that reading a mesh does not import scipy.
+    """
+    labels = np.arange(n)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    while len(edges):
+        lu, lv = labels[edges[:, 0]], labels[edges[:, 1]]
+        differ = lu != lv
+        if not differ.any():
+            break
+        lu, lv = lu[differ], lv[differ]
+        low = np.minimum(lu, lv)
+        np.minimum.at(labels, lu, low)  # hook each root onto the lowest root it touches
+        np.minimum.at(labels, lv, low)
+        while True:  # every vertex points at its root again
+            nxt = labels[labels]
+            if np.array_equal(nxt, labels):
+                break
+            labels = nxt
+        edges = edges[differ]
+    roots, labels = np.unique(labels, return_inverse=True)
+    return len(roots), labels.reshape(-1)
 
 
 def boundary_loops(verts, edges, counts) -> np.ndarray:

@@ -1,11 +1,9 @@
 """Spectral operators of a shape: Laplacian and mass, eigenbasis, tangent gradients, WKS.
 
 All quantities are computed on the shape centred and scaled to unit total area.
-`SpectralShape` carries everything the network, solver and losses need.
+`SpectralShape` (spectral/shape.py) carries everything the network, solver and losses need.
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -14,50 +12,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..errors import InputError
 from ..io.mesh import Mesh, unique_edges
-
-N_WKS = 128
-
-
-@dataclass
-class SpectralShape:
-    """Per-shape operators (n vertices, k eigenpairs); float32 except sparse indices.
-
-    vertices: (n, 3) unit-area, centred coordinates.   faces: (m, 3).
-    mass: (n,) lumped mass (sums to 1).                 evals: (k,) >= 0, ascending.
-    evecs: (n, k) M-orthonormal eigenfunctions Phi; evecs_trans = Phi^T M is (k, n).
-    grad_x, grad_y: (n, n) sparse tangent-gradient operators (DiffusionNet frames).
-    stiffness: (n, n) sparse PSD cotangent (or robust) stiffness W.
-    wks: (n, 128) wave kernel signature.   centre (3,), scale: x_unit = (x - centre) * scale.
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    mass: np.ndarray
-    evals: np.ndarray
-    evecs: np.ndarray
-    grad_x: sp.csr_matrix
-    grad_y: sp.csr_matrix
-    stiffness: sp.csr_matrix
-    wks: np.ndarray
-    centre: np.ndarray
-    scale: float
-
-    @property
-    def n_vertices(self) -> int:
-        return int(self.vertices.shape[0])
-
-    @property
-    def k(self) -> int:
-        return int(self.evals.shape[0])
-
-    @property
-    def evecs_trans(self) -> np.ndarray:
-        return (self.evecs * self.mass[:, None]).T
-
-    @property
-    def area(self) -> float:
-        return float(self.mass.sum())
-
+from .shape import N_WKS, SpectralShape
 
 # ----------------------------------------------------------------------------- operators
 
@@ -119,7 +74,6 @@ def _orthonormalise(Z, basis, rng, drop=1e-10):
     """Orthonormalise the columns of Z (already orthogonal to `basis`) by Cholesky QR
     twice; returns (Q, R) with Z = Q R. Directions that vanish (an invariant subspace
     was reached) are replaced by random ones orthogonal to everything, with zero R rows."""
-    b = Z.shape[1]
     G = Z.T @ Z
     scale = np.sqrt(max(float(np.max(np.diag(G))), 1e-300))
     try:

@@ -16,11 +16,10 @@ import os
 import warnings as _warnings
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..errors import InputError
 from ..io.mesh import Mesh
-from .basis import N_WKS, SpectralShape, compute_spectral
+from .shape import N_WKS, SpectralShape
 
 FORMAT_VERSION = 2
 _WARNED: set = set()
@@ -66,28 +65,40 @@ def _pack(s: SpectralShape) -> dict:
     return out
 
 
-def _unpack(z) -> SpectralShape:
+def _check(z) -> dict:
+    """The dense arrays of an entry, checked for consistency (ValueError otherwise), and the
+    raw parts of its sparse operators; builds no scipy object."""
     if not hasattr(z, "files"):
         raise ValueError("not an npz archive")
     if int(z["format_version"]) != FORMAT_VERSION:
         raise ValueError("other format version")
     kw = {name: z[name] for name in _DENSE}
-    n = kw["vertices"].shape[0]
-    for name in _SPARSE:
-        kw[name] = sp.csr_matrix((z[name + "_data"], z[name + "_indices"], z[name + "_indptr"]), shape=(n, n))
-    kw["scale"] = float(z["scale"])
-    s = SpectralShape(**kw)
-    k = s.k
-    if (s.vertices.shape != (n, 3) or s.evecs.shape != (n, k) or s.evals.shape != (k,)
-            or s.mass.shape != (n,) or s.wks.shape != (n, N_WKS) or s.faces.ndim != 2
-            or s.centre.shape != (3,)):
+    n, k = kw["vertices"].shape[0], kw["evals"].shape[0]
+    if (kw["vertices"].shape != (n, 3) or kw["evecs"].shape != (n, k) or kw["evals"].shape != (k,)
+            or kw["mass"].shape != (n,) or kw["wks"].shape != (n, N_WKS) or kw["faces"].ndim != 2
+            or kw["centre"].shape != (3,)):
         raise ValueError("inconsistent shapes")
-    if s.faces.size and (s.faces.min() < 0 or s.faces.max() >= n):
+    faces = kw["faces"]
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
         raise ValueError("face indices out of range")
-    if not (np.isfinite(s.evecs).all() and np.isfinite(s.evals).all() and np.isfinite(s.mass).all()
-            and np.isfinite(s.wks).all()):
+    if not (np.isfinite(kw["evecs"]).all() and np.isfinite(kw["evals"]).all() and np.isfinite(kw["mass"]).all()
+            and np.isfinite(kw["wks"]).all()):
         raise ValueError("non-finite values")
-    return s
+    for name in _SPARSE:
+        parts = tuple(z[name + suffix] for suffix in ("_data", "_indices", "_indptr"))
+        if parts[2].shape != (n + 1,) or parts[0].shape != parts[1].shape:
+            raise ValueError("inconsistent sparse operator")
+        kw[name] = parts
+    kw["scale"] = float(z["scale"])
+    return kw
+
+
+def _unpack(kw: dict) -> SpectralShape:
+    import scipy.sparse as sp
+
+    n = kw["vertices"].shape[0]
+    sparse = {name: sp.csr_matrix(kw[name], shape=(n, n)) for name in _SPARSE}
+    return SpectralShape(**{**kw, **sparse})
 
 
 class SpectralCache:
@@ -104,20 +115,21 @@ class SpectralCache:
     def path_for(self, mesh: Mesh) -> str:
         return os.path.join(self.cache_dir, mesh_key(mesh) + ".npz")
 
-    def load(self, path: str, k: int, mesh: Mesh | None = None):
-        """The entry at `path` sliced to k eigenpairs, or None (missing, too few
-        eigenpairs, or unreadable: then warned once and left to be overwritten)."""
+    def _read(self, path: str, k: int, mesh: Mesh | None):
+        """The checked arrays of the entry at `path` (see `_check`), or None: missing, too few
+        eigenpairs, or unreadable (then warned once and left to be overwritten)."""
         if not os.path.exists(path):
             return None
         try:
             with open(path, "rb") as fh:  # our handle: np.load leaks its own on errors
                 z = np.load(fh, allow_pickle=False)
                 try:
-                    s = _unpack(z)
+                    kw = _check(z)
                 finally:
                     if hasattr(z, "close"):
                         z.close()
-            if mesh is not None and (s.n_vertices != mesh.n_vertices or s.faces.shape != mesh.faces.shape):
+            if mesh is not None and (kw["vertices"].shape[0] != mesh.n_vertices
+                                     or kw["faces"].shape != mesh.faces.shape):
                 raise ValueError("entry does not match the mesh")
         except FileNotFoundError:  # removed since the check: a plain miss
             return None
@@ -127,9 +139,13 @@ class SpectralCache:
                 _warnings.warn(f"cache entry {path} is corrupt ({type(exc).__name__}: "
                                f"{str(exc).splitlines()[0][:60] if str(exc) else ''}); recomputing")
             return None
-        if s.k < k:
-            return None
-        return truncate(s, k)
+        return kw if kw["evals"].shape[0] >= k else None
+
+    def load(self, path: str, k: int, mesh: Mesh | None = None):
+        """The entry at `path` sliced to k eigenpairs, or None (missing, too few
+        eigenpairs, or unreadable: then warned once and left to be overwritten)."""
+        kw = self._read(path, k, mesh)
+        return None if kw is None else truncate(_unpack(kw), k)
 
     def get(self, mesh: Mesh, k: int = 200) -> SpectralShape:
         self.last_hit = False
@@ -141,11 +157,34 @@ class SpectralCache:
             self.last_hit = True
             return s
         s = compute_spectral(mesh, k)
+        self._store(path, s)
+        return s
+
+    def ensure(self, mesh: Mesh, k: int = 200) -> bool:
+        """Make sure the cache holds a readable entry of at least k eigenpairs for `mesh`,
+        computing and storing it otherwise; True on a hit. Reads a hit's arrays without
+        building the shape (`fmatch preprocess`). Without a cache folder: computes, False."""
+        if self.cache_dir is None:
+            compute_spectral(mesh, k)
+            return False
+        path = self.path_for(mesh)
+        if self._read(path, k, mesh) is not None:
+            return True
+        self._store(path, compute_spectral(mesh, k))
+        return False
+
+    def _store(self, path: str, s: SpectralShape) -> None:
         try:
             save_npz_atomic(path, _pack(s))
         except InputError as exc:  # an unwritable cache is not the user's input: warn, go on
             _warnings.warn(f"cannot write cache entry in {self.cache_dir} ({exc}); continuing without")
-        return s
+
+
+def compute_spectral(mesh: Mesh, k: int) -> SpectralShape:
+    """basis.compute_spectral, imported on a miss only (a hit imports no scipy)."""
+    from .basis import compute_spectral as compute
+
+    return compute(mesh, k)
 
 
 def truncate(s: SpectralShape, k: int) -> SpectralShape:

@@ -1,19 +1,17 @@
 """The cached spectral stage for many files: `fmatch preprocess`, and shape loading."""
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
 import traceback
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from ..errors import FmatchError, InputError
 from ..geometry.orientation import outward
 from ..io.mesh import Mesh, load_mesh, validate
 from ..settings import DEFAULTS
-from .basis import SpectralShape
 from .cache import SpectralCache
+from .shape import SpectralShape
 
 
 def read_input(source, name: str | None = None) -> Mesh:
@@ -41,6 +39,20 @@ def read_input(source, name: str | None = None) -> Mesh:
     return validate(label, verts, faces)
 
 
+def prepare_mesh(source, k: int = 200, name: str | None = None,
+                 inward: float = DEFAULTS.partial.inward_volume, min_boundary: float = DEFAULTS.partial.min_boundary
+                 ) -> Mesh:
+    """The mesh of `load_shape` before its spectral stage: read, validated, a whole one wound
+    outward; its repair warnings issued. InputError when it has no more than k usable vertices."""
+    mesh = outward(read_input(source, name), inward, min_boundary)
+    if mesh.n_vertices <= k:
+        raise InputError(f"{mesh.path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
+                         f"are needed for k={k} eigenfunctions (use a smaller --k)")
+    for w in mesh.warnings:
+        warnings.warn(f"{mesh.path}: {w}")
+    return mesh
+
+
 def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | None = None,
                inward: float = DEFAULTS.partial.inward_volume, min_boundary: float = DEFAULTS.partial.min_boundary
                ) -> tuple[Mesh, SpectralShape, bool]:
@@ -50,13 +62,7 @@ def load_shape(source, k: int = 200, cache_dir: str | None = None, name: str | N
     The mesh's repair warnings are issued with `warnings.warn` (prefixed by the path).
     InputError when the input is bad or has no more than k usable vertices.
     """
-    mesh = outward(read_input(source, name), inward, min_boundary)
-    path = mesh.path
-    if mesh.n_vertices <= k:
-        raise InputError(f"{path}: mesh has {mesh.n_vertices} usable vertices; at least {k + 1} "
-                         f"are needed for k={k} eigenfunctions (use a smaller --k)")
-    for w in mesh.warnings:
-        warnings.warn(f"{path}: {w}")
+    mesh = prepare_mesh(source, k, name, inward, min_boundary)
     cache = SpectralCache(cache_dir)
     shape = cache.get(mesh, k)
     return mesh, shape, cache.last_hit
@@ -68,7 +74,8 @@ def _one(args):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            mesh, shape, hit = load_shape(path, k, cache_dir)
+            mesh = prepare_mesh(path, k)
+            hit = SpectralCache(cache_dir).ensure(mesh, k)
         except FmatchError as exc:
             return dict(path=path, error=str(exc), code=exc.exit_code,
                         seconds=time.perf_counter() - t0, warnings=[str(w.message) for w in caught])
@@ -104,6 +111,9 @@ def preprocess_files(paths, k=200, cache_dir=None, jobs=1, on_done=None) -> list
             if on_done:
                 on_done(r)
     else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as ex:
             futures = {ex.submit(_one, t): i for i, t in enumerate(tasks)}
