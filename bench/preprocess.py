@@ -134,8 +134,10 @@ def run_child(path, k, hits):
 
 def process_seconds(args, runs=5) -> float:
     """Median wall time of `python -m fmatch_cli ARGS` in a fresh process (start-up and imports
-    included), over `runs` runs."""
+    included), over `runs` runs. Byte-code is cached, as for an installed package (a set
+    PYTHONDONTWRITEBYTECODE would recompile fmatch's modules in every run)."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     times = []
     for _ in range(runs):
         t = time.perf_counter()
