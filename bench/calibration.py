@@ -4,6 +4,8 @@
         [--label after] [--src DIR] [--set KEY=VALUE ...] [--max-pairs N] [--out JSON]
     python bench/calibration.py --src /root/fm_before/src --label before   # an older checkout's code
     python bench/calibration.py --markdown-only [--label NAME]              # tables from the json
+    python bench/calibration.py --part 1/2 & python bench/calibration.py --part 2/2; \
+        python bench/calibration.py --merge-parts                         # one run in two processes
 
 Pairs are made of training shapes only (FAUST_r tr_reg_000-079, subject = index // 10; SMAL_r
 train.txt), deterministic and seeded. Per kind --per-kind evenly spaced shapes A are remade in
@@ -46,6 +48,7 @@ import collections
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -230,18 +233,52 @@ def code_of(src) -> str:
     return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no", "--", ".") else "")
 
 
-def store(path, label, row):
-    results = {}
-    if os.path.exists(path):
-        with open(path) as fh:
-            results = json.load(fh)
-    results[label] = row
+def store(path, label, row, drop=()):
+    """Set results[label] = row (and remove the labels in `drop`) in the json at `path`, under a lock,
+    so that processes measuring parts of one run (--part) can share the file."""
+    import fcntl
+
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(tmp, path)
+    with open(path + ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        results = {}
+        if os.path.exists(path):
+            with open(path) as fh:
+                results = json.load(fh)
+        results[label] = row
+        for name in drop:
+            results.pop(name, None)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as fh:
+            json.dump(results, fh, indent=1)
+        os.replace(tmp, path)
     return results
+
+
+def merge_parts(path, label) -> dict:
+    """Join the rows 'LABEL, part i/n' of `path` (one run split over n processes by --part) into
+    LABEL, the pairs in the whole run's order; the part rows are removed."""
+    with open(path) as fh:
+        results = json.load(fh)
+    parts = {}
+    for name, r in results.items():
+        m = re.fullmatch(re.escape(label) + r", part (\d+)/(\d+)", name)
+        if m:
+            parts.setdefault(int(m.group(2)), {})[int(m.group(1))] = (name, r)
+    complete = [n for n, got in parts.items() if sorted(got) == list(range(1, n + 1))]
+    if not complete:
+        sys.exit(f"no complete set of rows '{label}, part i/n' in {path}")
+    n = max(complete)
+    rows = [parts[n][i][1] for i in range(1, n + 1)]
+    if not all(r.get("finished") for r in rows):
+        sys.exit(f"a part of '{label}' has not finished (resume it with --part I/{n} --resume)")
+    total = sum(len(r["per_pair"]) for r in rows)
+    merged = [None] * total
+    for i, r in enumerate(rows):
+        merged[i::n] = r["per_pair"]
+    row = dict(rows[0], command=rows[0]["command"].replace(f" --part 1/{n}", ""), per_pair=merged,
+               started=min(r["started"] for r in rows), finished=max(r["finished"] for r in rows), merged_from=n)
+    return store(path, label, row, drop=[parts[n][i][0] for i in range(1, n + 1)])
 
 
 def distortions(mesh_a, mesh_b, p2p_ab, sources=(16, 48)) -> dict:
@@ -430,12 +467,19 @@ def main():
     ap.add_argument("--cache-dir", default=None, help="spectral cache [default: a new empty folder]")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "calibration.json"))
     ap.add_argument("--markdown-only", action="store_true", help="print the tables of --out; nothing is measured")
+    ap.add_argument("--part", default=None, metavar="I/N",
+                    help="match every N-th pair from the I-th, into the row 'LABEL, part I/N' (--merge-parts joins them)")
+    ap.add_argument("--merge-parts", action="store_true",
+                    help="join --label's rows of a run split by --part into one row; nothing is measured")
     args = ap.parse_args()
     if args.markdown_only:
         with open(args.out) as fh:
             results = json.load(fh)
         only = args.label if "--label" in sys.argv[1:] else None
         print(markdown(results, only))
+        return
+    if args.merge_parts:
+        print(markdown(merge_parts(args.out, args.label), args.label))
         return
     if not os.path.isdir(args.data):
         sys.exit(f"benchmark data not found at {args.data}: set FMATCH_DATA or --data")
@@ -445,6 +489,11 @@ def main():
     if unknown:
         sys.exit(f"unknown kind or way: {', '.join(unknown)} (kinds faust, smal; ways {', '.join(WAYS)})")
     pairs = subset(build_pairs(args.data, kinds, args.per_kind, ways, args.flips), args.max_pairs)
+    if args.part:
+        i, n = (int(x) for x in args.part.split("/"))
+        if not 1 <= i <= n:
+            sys.exit(f"--part {args.part}: expected I/N with 1 <= I <= N")
+        pairs, args.label = pairs[i - 1::n], f"{args.label}, part {i}/{n}"
     argv = sys.argv[1:]
     if "--cache-dir" in argv:
         i = argv.index("--cache-dir")
