@@ -468,7 +468,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(HERE, "results", "calibration.json"))
     ap.add_argument("--markdown-only", action="store_true", help="print the tables of --out; nothing is measured")
     ap.add_argument("--part", default=None, metavar="I/N",
-                    help="match every N-th pair from the I-th, into the row 'LABEL, part I/N' (joined by --merge-parts)")
+                    help="match every N-th pair from the I-th, as the row 'LABEL, part I/N' (see --merge-parts)")
     ap.add_argument("--merge-parts", action="store_true",
                     help="join --label's rows of a run split by --part into one row; nothing is measured")
     args = ap.parse_args()
