@@ -44,7 +44,8 @@ matrix is positive definite, so pivoting only costs time), and a thick-restart b
 (block 8, `spectral.block_lanczos`) orthogonalises with matrix-matrix (BLAS3) products; it
 agrees with scipy's `eigsh` to 1e-9 in the eigenvalues. `eigsh` with k = 200 keeps 401
 Lanczos vectors and re-orthogonalises each new one with matrix-vector products, memory-bound
-on an n x 401 basis: about 24 s on the 13k mesh and 5 minutes at 200k. Of the remaining time,
+on an n x 401 basis: 7.4 s on the 13k mesh against 2.9 s (`spectral.eigenbasis(..., method=
+"arpack")` and `"block"`, one run each, AMD EPYC). Of the remaining time,
 about 55 % is triangular solves (~576 right-hand sides) and 40 % orthogonalisation. The
 Laplacian is built once, and edges and faces are de-duplicated with integer keys. The 200k
 cache hit is dominated by parsing the 214k-vertex OBJ text.
