@@ -133,9 +133,21 @@ def _corrupt_cases():
         arrays["grad_x_indptr"] = arrays["grad_x_indptr"][:-2]
         save_npz_atomic(p, arrays)
 
+    def sparse_counts(p):  # the right length, but rows that claim more entries than there are
+        with np.load(p) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["stiffness_indptr"] = arrays["stiffness_indptr"] * 2
+        save_npz_atomic(p, arrays)
+
+    def sparse_index(p):
+        with np.load(p) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["grad_y_indices"] = arrays["grad_y_indices"] + len(arrays["vertices"])
+        save_npz_atomic(p, arrays)
+
     return dict(truncate=truncate, garbage=garbage, npy_magic=npy_magic, flip_bytes=flip_bytes, empty=empty,
                 other_version=other_version, missing_array=missing_array, wrong_shape=wrong_shape,
-                sparse_indptr=sparse_indptr)
+                sparse_indptr=sparse_indptr, sparse_counts=sparse_counts, sparse_index=sparse_index)
 
 
 CORRUPT = _corrupt_cases()
@@ -162,7 +174,7 @@ def test_corrupt_entry_is_detected_warned_once_and_recomputed(tmp_path, mesh, ca
     assert [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")] == []
 
 
-@pytest.mark.parametrize("case", ["truncate", "wrong_shape", "sparse_indptr"])
+@pytest.mark.parametrize("case", ["truncate", "wrong_shape", "sparse_indptr", "sparse_counts"])
 def test_ensure_hits_misses_and_replaces_corrupt_entries(tmp_path, mesh, case):
     """ensure (fmatch preprocess): False and an entry written on a miss, True on a hit (also for
     fewer eigenpairs), False for more; a corrupt entry is warned about and rewritten."""

@@ -85,10 +85,12 @@ def _check(z) -> dict:
             and np.isfinite(kw["wks"]).all()):
         raise ValueError("non-finite values")
     for name in _SPARSE:
-        parts = tuple(z[name + suffix] for suffix in ("_data", "_indices", "_indptr"))
-        if parts[2].shape != (n + 1,) or parts[0].shape != parts[1].shape:
+        data, indices, indptr = (z[name + suffix] for suffix in ("_data", "_indices", "_indptr"))
+        if (indptr.shape != (n + 1,) or data.shape != indices.shape or data.ndim != 1 or indptr[0] != 0
+                or indptr[-1] != len(indices) or (np.diff(indptr) < 0).any()
+                or (indices.size and (indices.min() < 0 or indices.max() >= n))):
             raise ValueError("inconsistent sparse operator")
-        kw[name] = parts
+        kw[name] = (data, indices, indptr)
     kw["scale"] = float(z["scale"])
     return kw
 
