@@ -158,6 +158,22 @@ def test_train_on_small_parts_records_the_smallest_share(dataset, tmp_path):
     assert read_checkpoint(str(out))["config"]["train"]["partial_min_area"] == 0.25
 
 
+def test_train_with_more_holes_records_the_count(dataset, tmp_path):
+    """--partial-holes MIN-MAX: recorded in the checkpoint; a bad value or one without --partial
+    is a usage error (exit 2, no checkpoint)."""
+    out = tmp_path / "holes.pt"
+    code, _, err = _train(dataset, out, tmp_path / "cache", "--partial", 1, "--partial-variants", 2,
+                          "--partial-holes", "4-6")
+    assert code == 0, err
+    assert read_checkpoint(str(out))["config"]["train"]["partial_holes"] == [4, 6]
+    for bad in ("0-2", "5-3", "x", "2-21"):
+        code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial", 1, "--partial-holes", bad)
+        assert code == 2 and "'--partial-holes'" in err and "Traceback" not in err, err
+    code, _, err = _train(dataset, tmp_path / "bad.pt", tmp_path / "cache", "--partial-holes", "2-4")
+    assert code == 2 and "--partial-holes needs --partial" in err, err
+    assert not (tmp_path / "bad.pt").exists()
+
+
 @pytest.mark.data
 def test_split_files_of_the_benchmark_data(fmatch_data):
     smal = os.path.join(fmatch_data, "SMAL_r")

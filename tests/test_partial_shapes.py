@@ -103,6 +103,25 @@ def test_min_area_widens_both_kinds_downwards(bumpy):
             partial_shape(verts, faces, np.random.default_rng(0), 0, min_area=bad)
 
 
+def test_hole_count_sets_how_many_holes_a_part_has(bumpy):
+    """partial_shape(n_holes=(lo, hi)): more holes give more boundary loops; (1, 3) is the default."""
+    from fmatch_cli.io.mesh import boundary_loops, unique_edges
+
+    verts, faces = bumpy
+
+    def loops(n_holes, seed):
+        kept, f, kind = partial_shape(verts, faces, np.random.default_rng(seed), 1, n_holes=n_holes)
+        assert kind == "holes"
+        edges, counts = unique_edges(f, len(kept))
+        return len(boundary_loops(verts[kept], edges, counts))
+
+    one = [loops((1, 1), s) for s in range(6)]
+    five = [loops((5, 5), s) for s in range(6)]
+    assert max(one) == 1 and np.mean(five) > 2, (one, five)
+    default = partial_shape(verts, faces, np.random.default_rng(3), 1)[0]
+    assert np.array_equal(default, partial_shape(verts, faces, np.random.default_rng(3), 1, n_holes=(1, 3))[0])
+
+
 def test_a_part_at_its_full_shapes_scale(bumpy):
     """ShapeOps.at_area: a part normalised to unit area, put back to `area` of its full shape:
     lengths by sqrt(area), eigenvalues by 1 / area; the gradients of the coordinate functions

@@ -98,6 +98,24 @@ class _NoProgress:
         pass
 
 
+class HoleCount(click.ParamType):
+    """--partial-holes: 'MIN-MAX' (1 <= MIN <= MAX <= 20), or one number for both."""
+
+    name = "MIN-MAX"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            lo, _, hi = str(value).partition("-")
+            lo, hi = int(lo), int(hi or lo)
+        except ValueError:
+            lo = hi = -1
+        if not 1 <= lo <= hi <= 20:
+            self.fail(f"'{value}': expected MIN-MAX with 1 <= MIN <= MAX <= 20", param, ctx)
+        return lo, hi
+
+
 def progress(quiet):
     """A rich progress bar on stderr when it is a terminal and not --quiet."""
     if quiet or not sys.stderr.isatty():
@@ -256,6 +274,8 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
 @click.option("--partial-min-area", default=None, type=click.FloatRange(0, 0.8, min_open=True, max_open=True),
               help="With --partial: the smallest share of its shape's area a part keeps [default: 0.5 for plane "
                    "cuts, 0.6 for holes; at most 0.8 and 0.9 either way].")
+@click.option("--partial-holes", default="1-3", show_default=True, type=HoleCount(),
+              help="With --partial: the fewest and most holes of a holed part, as MIN-MAX.")
 @click.option("--remesh", "remesh", default=0.0, show_default=True, type=click.FloatRange(0, 1),
               help="Share of the steps (of those without a partial shape) that pair a shape with a remeshed "
                    "copy of another (decimated, anisotropic, subdivided, denser on one side or noisy; 0.6-4x "
@@ -265,7 +285,7 @@ def preprocess(paths, k, jobs, cache_dir, quiet):
 @common_options()
 def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, sample, w_bij, w_orth, w_couple,
           w_contrast, w_dirichlet, checkpoint_every, val_pairs, val_every, nproc, bf16, partial, partial_variants,
-          partial_min_area, remesh, remesh_variants, cache_dir, device, quiet):
+          partial_min_area, partial_holes, remesh, remesh_variants, cache_dir, device, quiet):
     """Train the matcher without supervision on random pairs of shapes."""
     import os
 
@@ -284,7 +304,7 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
         raise click.UsageError("--pose needs --input xyz (WKS input does not depend on rotations)")
     if val_pairs is None and "--val-every" in _given_options(click.get_current_context()):
         raise click.UsageError("--val-every needs --val-pairs")
-    for opt in ("--partial-variants", "--partial-min-area"):
+    for opt in ("--partial-variants", "--partial-min-area", "--partial-holes"):
         if partial == 0 and opt in _given_options(click.get_current_context()):
             raise click.UsageError(f"{opt} needs --partial FRACTION > 0")
     if remesh == 0 and "--remesh-variants" in _given_options(click.get_current_context()):
@@ -306,7 +326,8 @@ def train(data, split, steps, out, resume, init, seed, input_type, pose, k, lr, 
                       weights=dict(bij=w_bij, orth=w_orth, couple=w_couple, contrast=w_contrast,
                                    dirichlet=w_dirichlet),
                       checkpoint_every=checkpoint_every, bf16=bf16, partial=partial, partial_variants=partial_variants,
-                      partial_min_area=partial_min_area, remesh=remesh, remesh_variants=remesh_variants,
+                      partial_min_area=partial_min_area, partial_holes=partial_holes, remesh=remesh,
+                      remesh_variants=remesh_variants,
                       model=dict(rotation=pose) if input_type == "xyz" else {})
     con = _console()
     if resume and not os.path.exists(out):

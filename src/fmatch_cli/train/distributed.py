@@ -127,7 +127,7 @@ class DistTrainer(Trainer):
         cfg, shard = self.cfg, (self.rank, self.world)
         if cfg.partial > 0:
             partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir, self.device,
-                         on_done[0], shard=shard, min_area=cfg.partial_min_area)
+                         on_done[0], shard=shard, min_area=cfg.partial_min_area, n_holes=cfg.partial_holes)
         if cfg.remesh > 0:
             remesh_pool(meshes, self.names, cfg.k, cfg.remesh_variants, cfg.seed, cache_dir, self.device,
                         on_done[1], shard=shard)

@@ -17,6 +17,7 @@ from ..errors import InputError
 
 MAX_TRIES = 200
 CUT_KEEP, HOLES_KEEP = (0.5, 0.8), (0.6, 0.9)  # default shares of the area a part keeps
+HOLES_COUNT = (1, 3)  # default number of holes of a holed part (inclusive)
 
 
 def plane_cut(verts, faces, rng, keep=CUT_KEEP):
@@ -35,9 +36,9 @@ def plane_cut(verts, faces, rng, keep=CUT_KEEP):
     raise _failed("plane cut", keep)
 
 
-def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=HOLES_KEEP):
+def geodesic_holes(verts, faces, rng, n_holes=HOLES_COUNT, keep=HOLES_KEEP):
     """(kept vertex indices (m,), faces (g, 3) into them): the shape less the vertices within
-    one radius of 1-3 random centres (`n_holes`, inclusive), distances along the edge graph;
+    one radius of n_holes[0]-n_holes[1] random centres (inclusive), distances along the edge graph;
     the radius removes a random share of the area drawn from 1 - `keep`, and the largest
     piece left is kept when its area fraction lies within `keep`."""
     from scipy.sparse.csgraph import dijkstra
@@ -64,10 +65,11 @@ def geodesic_holes(verts, faces, rng, n_holes=(1, 3), keep=HOLES_KEEP):
     raise _failed("geodesic holes", keep)
 
 
-def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None):
+def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None, n_holes=HOLES_COUNT):
     """(kept, faces, kind) of one partial shape: a plane cut for an even `variant`, geodesic
     holes for an odd one (half of each, as SHREC'16 partial has cuts and holes). min_area: the
-    smallest share of the area a part keeps, for both kinds [default: CUT_KEEP, HOLES_KEEP]."""
+    smallest share of the area a part keeps, for both kinds [default: CUT_KEEP, HOLES_KEEP];
+    n_holes: (fewest, most) holes of a holed part."""
     cut_keep, holes_keep = CUT_KEEP, HOLES_KEEP
     if min_area is not None:
         if not 0 < min_area < cut_keep[1]:
@@ -75,7 +77,7 @@ def partial_shape(verts, faces, rng, variant: int, min_area: float | None = None
         cut_keep, holes_keep = (min_area, cut_keep[1]), (min_area, holes_keep[1])
     if variant % 2 == 0:
         return (*plane_cut(verts, faces, rng, keep=cut_keep), "cut")
-    return (*geodesic_holes(verts, faces, rng, keep=holes_keep), "holes")
+    return (*geodesic_holes(verts, faces, rng, n_holes=n_holes, keep=holes_keep), "holes")
 
 
 def _arrays(verts, faces):

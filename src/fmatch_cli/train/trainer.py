@@ -54,6 +54,7 @@ class TrainConfig:
     partial: float = 0.0  # share of the steps whose Y is a partial shape (module docstring)
     partial_variants: int = 4  # partial shapes per training shape in the pool
     partial_min_area: float | None = None  # smallest area share of a part (partial_shapes.partial_shape)
+    partial_holes: tuple = (1, 3)  # (fewest, most) holes of a holed part (partial_shapes.partial_shape)
     remesh: float = 0.0  # share of the other steps whose Y is a remeshed copy (module docstring)
     remesh_variants: int = 4  # remeshed copies per training shape in the pool
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
@@ -162,11 +163,13 @@ def build_pool(meshes, names, variants: int, seed: int, stream: int, make, on_do
 
 
 def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
-                 on_done=None, shard: tuple[int, int] | None = None, min_area: float | None = None) -> list:
+                 on_done=None, shard: tuple[int, int] | None = None, min_area: float | None = None,
+                 n_holes=(1, 3)) -> list:
     """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name
     (build_pool): even variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape);
     their spectra go through the cache (keyed by content), so a later run with the same seed
-    reads them back. min_area: the smallest share of its shape's area a part keeps."""
+    reads them back. min_area: the smallest share of its shape's area a part keeps; n_holes:
+    (fewest, most) holes of a holed part."""
     from ..io.mesh import validate
     from ..matching.partial import mesh_area
     from ..spectral.cache import SpectralCache
@@ -176,7 +179,7 @@ def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None
 
     def make(mesh, name, v, rng):
         try:
-            kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v, min_area)
+            kept, faces, kind = partial_shape(mesh.vertices, mesh.faces, rng, v, min_area, tuple(n_holes))
         except InputError as exc:
             raise InputError(f"{name}: {exc}") from None
         part = validate(f"{name} ({kind} {v})", mesh.vertices[kept], faces, min_vertices=k + 1)
@@ -307,7 +310,8 @@ class Trainer:
             self._fill_pool_cache(meshes, cache_dir, progress)
         if cfg.partial > 0:
             self.pool = partial_pool(meshes, self.names, cfg.k, cfg.partial_variants, cfg.seed, cache_dir,
-                                     self.device, progress[0], min_area=cfg.partial_min_area)
+                                     self.device, progress[0], min_area=cfg.partial_min_area,
+                                     n_holes=cfg.partial_holes)
             self.log(self._pool_summary())
         if cfg.remesh > 0:
             self.remade = remesh_pool(meshes, self.names, cfg.k, cfg.remesh_variants, cfg.seed, cache_dir,
@@ -393,12 +397,14 @@ class Trainer:
         """Warn when the checkpoint was trained with other partial or remeshing options."""
         cfg = self.cfg
         area = lambda a: "" if a is None else f" --partial-min-area {a:g}"
-        options = lambda p, pv, a, r, rv: (f"--partial {p:g} --partial-variants {pv}{area(a)}",
-                                           f"--remesh {r:g} --remesh-variants {rv}")
+        holes = lambda h: "" if tuple(h) == (1, 3) else f" --partial-holes {h[0]}-{h[1]}"
+        options = lambda p, pv, a, h, r, rv: (f"--partial {p:g} --partial-variants {pv}{area(a)}{holes(h)}",
+                                              f"--remesh {r:g} --remesh-variants {rv}")
         was = options(float(saved.get("partial", 0.0)), int(saved.get("partial_variants", cfg.partial_variants)),
-                      saved.get("partial_min_area"), float(saved.get("remesh", 0.0)),
-                      int(saved.get("remesh_variants", cfg.remesh_variants)))
-        now = options(cfg.partial, cfg.partial_variants, cfg.partial_min_area, cfg.remesh, cfg.remesh_variants)
+                      saved.get("partial_min_area"), saved.get("partial_holes", (1, 3)),
+                      float(saved.get("remesh", 0.0)), int(saved.get("remesh_variants", cfg.remesh_variants)))
+        now = options(cfg.partial, cfg.partial_variants, cfg.partial_min_area, cfg.partial_holes, cfg.remesh,
+                      cfg.remesh_variants)
         for w, n in zip(was, now):
             if w != n:
                 warnings.warn(f"{self.out} was trained with {w}; it continues with {n}")
@@ -455,7 +461,8 @@ class Trainer:
                                 first_shapes=self.names[:3], sample=self.cfg.sample, lr=self.cfg.lr,
                                 weights=self.cfg.weights, seed=self.cfg.seed, bf16=self.cfg.bf16,
                                 partial=self.cfg.partial, partial_variants=self.cfg.partial_variants,
-                                partial_min_area=self.cfg.partial_min_area, remesh=self.cfg.remesh,
+                                partial_min_area=self.cfg.partial_min_area,
+                                partial_holes=list(self.cfg.partial_holes), remesh=self.cfg.remesh,
                                 remesh_variants=self.cfg.remesh_variants, wall_seconds=round(self.elapsed, 1),
                                 validation=self.val_history))
         save_checkpoint(path or self.out, self.model, self.cfg.k, extra=extra, train_state=state)
