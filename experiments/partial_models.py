@@ -5,8 +5,11 @@ canonical-pose model, also the frames it chose (pose.best_pose's (i, j) of pose.
 the upright ones: the candidates whose up is nearest the file's +y (training shapes are upright).
 
     FMATCH_DATA=... python experiments/partial_models.py faust|smal [--seed 37037] --work W [--out FILE]
+        [--models M1 M2]
 
-Rows go to experiments/results/partial_models.json under "DATASET SEED".
+--models: two other models (shipped names or checkpoint paths) in place of the partial and the
+full one. Rows go to experiments/results/partial_models.json under "DATASET SEED" (with
+--models, "DATASET SEED M1 M2", by file stems).
 """
 from __future__ import annotations
 
@@ -51,10 +54,11 @@ def main():
     ap.add_argument("--seed", type=int, default=pp.SEED)
     ap.add_argument("--work", required=True, help="folder for the part files and a spectral cache")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "partial_models.json"))
+    ap.add_argument("--models", nargs=2, default=None, metavar="MODEL", help="two models in place of the defaults")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
     parts = pp.posed_parts(args.data, 16, args.work, sets=(args.dataset,), seed=args.seed)
-    names = MODELS[args.dataset]
+    names = tuple(args.models) if args.models else MODELS[args.dataset]
     matchers = {m: Matcher(model=m, tta=0, cache_dir=os.path.join(args.work, "cache")) for m in names}
     rows = []
     for p in parts:
@@ -83,7 +87,8 @@ def main():
                        error_upright_frames=round(float(np.mean(upright)), 2) if upright else None)
     print(json.dumps(summary))
     results = json.load(open(args.out)) if os.path.exists(args.out) else {}
-    results[f"{args.dataset} {args.seed}"] = dict(summary=summary, rows=rows)
+    stems = " ".join(os.path.splitext(os.path.basename(m))[0] for m in names) if args.models else ""
+    results[f"{args.dataset} {args.seed} {stems}".strip()] = dict(summary=summary, rows=rows)
     _write_json(args.out, results)
 
 
