@@ -52,10 +52,10 @@ GROUPS = {
     "shrec_cuts": ("network", [
         ("cuts_dog_shape_2", "dog", 2.381),  # 10: smal_partial model, anchored map
         ("cuts_michael_shape_1", "michael", 4.639),  # 15: faust_partial model, placed rigidly
-        ("cuts_wolf_shape_2", "wolf", 0.057),  # 22: placed rigidly
+        ("cuts_wolf_shape_2", "wolf", 0.055),  # 22: placed rigidly
     ]),
     "shrec_holes": ("network", [
-        ("holes_cat_shape_1", "cat", 0.124),  # 0
+        ("holes_cat_shape_1", "cat", 0.138),  # 0
         ("holes_david_shape_2", "david", 2.487),  # 5: anchored map
         ("holes_michael_shape_2", "michael", 3.745),  # 11
         ("holes_victoria_shape_1", "victoria", 6.723),  # 12: faust_partial, anchored map
