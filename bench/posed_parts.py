@@ -247,8 +247,11 @@ def main():
     print(label, json.dumps(summary, indent=1))
     out = os.path.join(HERE, "results", "posed_parts.json")
     old = json.load(open(out)) if os.path.exists(out) else {}
+    argv = sys.argv[1:]
+    if "--work" in argv:  # no machine's paths in the record
+        argv[argv.index("--work") + 1] = "W"
     old[label] = dict(summary=summary, parts=rows, seed=args.seed, near=args.near, cpu=cpu_name(), commit=git_commit(),
-                      command="python bench/posed_parts.py " + " ".join(sys.argv[1:]))
+                      command="python bench/posed_parts.py " + " ".join(argv))
     with open(out + ".tmp", "w") as fh:
         json.dump(old, fh, indent=1)
     os.replace(out + ".tmp", out)
