@@ -161,7 +161,11 @@ def main():
             kinds[label] = pairs[0][2]
     res_path = os.path.join(HERE, "results", "model_choice.json")
     results = json.load(open(res_path)) if os.path.exists(res_path) else {}
-    cmd = "python bench/model_choice.py " + " ".join(sys.argv[1:])
+    argv = sys.argv[1:]
+    if "--cache-dir" in argv:  # the cache folder changes no result; no machine's paths in the record
+        i = argv.index("--cache-dir")
+        argv = argv[:i] + argv[i + 2:]
+    cmd = "python bench/model_choice.py " + " ".join(argv)
     for label, pairs in groups.items():
         rows = choices(matcher, pairs, label)
         count = collections.Counter(r["chosen"] for r in rows)
