@@ -2,7 +2,7 @@
 
     python bench/calibration.py [--data DIR] [--kinds faust,smal] [--per-kind 8] [--ways W,...]
         [--label after] [--src DIR] [--set KEY=VALUE ...] [--max-pairs N] [--out JSON]
-    python bench/calibration.py --src /root/fm_before/src --label before   # an older checkout's code
+    python bench/calibration.py --src OLD/src --label before          # an older checkout's code
     python bench/calibration.py --markdown-only [--label NAME]              # tables from the json
     python bench/calibration.py --part 1/2 & python bench/calibration.py --part 2/2; \
         python bench/calibration.py --merge-parts                         # one run in two processes
