@@ -36,6 +36,7 @@ from ..nn.diffusion_net import ShapeOps
 from ..nn.losses import DEFAULT_WEIGHTS, pair_loss, partial_diag, sample_shape
 from ..nn.model import FMatchModel
 from ..spectral.preprocess import load_shape
+from .partial_shapes import HOLES_COUNT
 
 
 @dataclass
@@ -54,7 +55,7 @@ class TrainConfig:
     partial: float = 0.0  # share of the steps whose Y is a partial shape (module docstring)
     partial_variants: int = 4  # partial shapes per training shape in the pool
     partial_min_area: float | None = None  # smallest area share of a part (partial_shapes.partial_shape)
-    partial_holes: tuple = (1, 3)  # (fewest, most) holes of a holed part (partial_shapes.partial_shape)
+    partial_holes: tuple = HOLES_COUNT  # (fewest, most) holes of a holed part (partial_shapes.partial_shape)
     remesh: float = 0.0  # share of the other steps whose Y is a remeshed copy (module docstring)
     remesh_variants: int = 4  # remeshed copies per training shape in the pool
     model: dict = field(default_factory=dict)  # FMatchModel keyword arguments (width, ...)
@@ -164,7 +165,7 @@ def build_pool(meshes, names, variants: int, seed: int, stream: int, make, on_do
 
 def partial_pool(meshes, names, k: int, variants: int, seed: int, cache_dir=None, device="cpu",
                  on_done=None, shard: tuple[int, int] | None = None, min_area: float | None = None,
-                 n_holes=(1, 3)) -> list:
+                 n_holes=HOLES_COUNT) -> list:
     """[[PartialShape] * variants] for each training mesh (validated Mesh) and its name
     (build_pool): even variants plane cuts, odd ones geodesic holes (partial_shapes.partial_shape);
     their spectra go through the cache (keyed by content), so a later run with the same seed
@@ -397,11 +398,11 @@ class Trainer:
         """Warn when the checkpoint was trained with other partial or remeshing options."""
         cfg = self.cfg
         area = lambda a: "" if a is None else f" --partial-min-area {a:g}"
-        holes = lambda h: "" if tuple(h) == (1, 3) else f" --partial-holes {h[0]}-{h[1]}"
+        holes = lambda h: "" if tuple(h) == HOLES_COUNT else f" --partial-holes {h[0]}-{h[1]}"
         options = lambda p, pv, a, h, r, rv: (f"--partial {p:g} --partial-variants {pv}{area(a)}{holes(h)}",
                                               f"--remesh {r:g} --remesh-variants {rv}")
         was = options(float(saved.get("partial", 0.0)), int(saved.get("partial_variants", cfg.partial_variants)),
-                      saved.get("partial_min_area"), saved.get("partial_holes", (1, 3)),
+                      saved.get("partial_min_area"), saved.get("partial_holes", HOLES_COUNT),
                       float(saved.get("remesh", 0.0)), int(saved.get("remesh_variants", cfg.remesh_variants)))
         now = options(cfg.partial, cfg.partial_variants, cfg.partial_min_area, cfg.partial_holes, cfg.remesh,
                       cfg.remesh_variants)
